@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -64,7 +65,7 @@ def test_clock_unwraps_across_u32() -> None:
     est = StateEstimator()
     start = (1 << 32) - 50
     ts = [est.update(frame(start + 20 * i)).t_s for i in range(6)]
-    for a, b in zip(ts, ts[1:], strict=False):
+    for a, b in itertools.pairwise(ts):
         assert b - a == pytest.approx(0.020, abs=1e-9)
     assert ts[0] == pytest.approx(start / 1000, abs=1e-9)
 
