@@ -508,6 +508,9 @@ class FuzzyController:
             q = q.tolist() if hasattr(q, "tolist") else list(q)
         if len(q) != 7:
             raise ValueError(f"q must have 7 entries (S,F,B,L,R,D,U), got {len(q)}")
+        total = sum(q)  # NaN or inf anywhere makes the sum non-finite (one check, ~0.1 us)
+        if not -math.inf < total < math.inf:
+            raise ValueError(f"q must be finite probabilities, got {list(q)}")
         m1 = max(q)
         i1 = q.index(m1)
         bucket = self._buckets[i1]
@@ -552,8 +555,6 @@ class FuzzyController:
         t = n0 / d0 if d0 > 0.0 else 0.0
         s_ = n1 / d1 if d1 > 0.0 else 0.0
         b = n2 / d2 if d2 > 0.0 else 0.0
-        if t != t or s_ != s_ or b != b:
-            raise ValueError(f"q must be finite probabilities, got {list(q)}")
         # Each x_j is inside its range already; the clip guards rounding only.
         return (
             lo[0] if t < lo[0] else hi[0] if t > hi[0] else t,
