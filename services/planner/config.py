@@ -1,0 +1,158 @@
+"""Typed settings of the planner: the chain, the mission layer and the fuzzy controller.
+
+Units: metres, seconds, 1/m for lambda, Hz for the control rate. Every default is the
+SPEC's where the SPEC gives one; the others are chosen and explained in docs/planner.md.
+:meth:`PlannerConfig.source_exact` gives the settings that reproduce the source's chain
+exactly (one step per call, no return to mission, no escape).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from services.common.messages import SONARS, Mode, Task
+from services.common.settings import Section
+
+__all__ = ["ChainSection", "FuzzySection", "MissionSection", "PlannerConfig", "SonarLetter"]
+
+SonarLetter = Literal["F", "B", "L", "R", "D", "U"]
+
+
+def _default_lam() -> dict[SonarLetter, float]:
+    return {"F": 1.0, "B": 1.0, "L": 1.0, "R": 1.0, "D": 1.0, "U": 1.0}
+
+
+class ChainSection(Section):
+    """Settings of the hidden Markov chain (SPEC 4; services.planner.hmc)."""
+
+    lam: dict[SonarLetter, float] = Field(default_factory=_default_lam)
+    """lambda_k (1/m) of e_k = lambda_k exp(-lambda_k s_k) by sonar letter; 1.0 each by
+    default (SPEC: probability 1 at zero range). One number sets all six; letters left out
+    of a table get 1.0."""
+    max_range: float = Field(default=5.0, gt=0.0, allow_inf_nan=False)
+    """Ranges at or beyond this (m) are "no echo" (SPEC 2)."""
+    min_range: float = Field(default=0.05, ge=0.0, allow_inf_nan=False)
+    """Ranges below this (m) are "no echo" (SPEC 2)."""
+    beta: float = Field(default=0.05, ge=0.0, le=1.0)
+    """Share of the nominal task blended into q per time constant T (per step when
+    rate_independent is false). 0 is the source's chain (no return to mission). 0.05 puts
+    the distance at which an obstacle starts to outweigh the mission near
+    ln(lambda / beta) / lambda = 3.0 m (docs/planner.md)."""
+    T: float = Field(default=1.0, gt=0.0, allow_inf_nan=False)
+    """Time constant (s) of the rate-independent step P_dt = I + (P - I) dt / T; one step
+    of dt = T is one step of the source's chain."""
+    rate_independent: bool = True
+    """True: step with the cycle's dt (P_dt). False: one source step per cycle, as the
+    source did once per ~3 s loop; its dynamics then depend on the loop rate."""
+
+    @field_validator("lam", mode="before")
+    @classmethod
+    def _lam_table(cls, value: object) -> object:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return dict.fromkeys(SONARS, float(value))
+        if isinstance(value, dict):
+            return {**_default_lam(), **value}
+        return value
+
+    @field_validator("lam")
+    @classmethod
+    def _lam_positive(cls, value: dict[SonarLetter, float]) -> dict[SonarLetter, float]:
+        for k, v in value.items():
+            if not (0.0 < v < math.inf):
+                raise ValueError(f"lam.{k}={v!r}: lambda must be positive and finite (1/m)")
+        return value
+
+    @model_validator(mode="after")
+    def _ranges_ordered(self) -> ChainSection:
+        if not self.min_range < self.max_range:
+            raise ValueError(
+                f"min_range={self.min_range!r} must be below max_range={self.max_range!r} (m)"
+            )
+        return self
+
+
+class MissionSection(Section):
+    """Settings of the mission layer (services.planner.mission): nominal task and escape."""
+
+    nominal: Task = "F"
+    """The mission's nominal task, blended in by the chain's beta; settable at run time."""
+    mode: Mode = "auto"
+    """Start mode: "auto" (chain, return and escape), "manual" (the chain runs for display,
+    no escape; an operator drives), "hold" (q is stop)."""
+    escape: bool = True
+    """Turn toward the freer side while the way of the nominal task stays blocked."""
+    escape_front_m: float = Field(default=2.0, gt=0.0, allow_inf_nan=False)
+    """The front (back, for nominal B) counts as blocked below this range (m). Keep it
+    beyond the distance at which the chain alone makes "backward" most likely (about
+    1.5 m at 0.25 m/s with beta = 0.05), or the robot backs off before it escapes."""
+    escape_clear_m: float = Field(default=0.3, ge=0.0, allow_inf_nan=False)
+    """Distance hysteresis (m): blocked way counts as clear again only at or beyond
+    escape_front_m + escape_clear_m (escape_vertical_m + escape_clear_m vertically)."""
+    escape_hold_s: float = Field(default=0.3, ge=0.0, allow_inf_nan=False)
+    """The way must stay blocked this long (s) before escape starts (ignores one-off echoes)."""
+    escape_release_s: float = Field(default=1.0, ge=0.0, allow_inf_nan=False)
+    """The way must stay clear this long (s) before the mission's nominal task returns."""
+    escape_side_margin_m: float = Field(default=0.3, ge=0.0, allow_inf_nan=False)
+    """Side hysteresis (m): the escape side changes only when the other side is freer by
+    more than this; within it the side of the previous escape is kept."""
+    escape_beta: float = Field(default=0.5, ge=0.0, le=1.0)
+    """Blend weight per time constant T used while escaping (instead of the chain's beta),
+    so the turn wins over the chain's absorbing "backward" state in about a second."""
+    return_beta: float = Field(default=0.5, ge=0.0, le=1.0)
+    """Blend weight per time constant T toward the mission's nominal task after an escape,
+    a change of nominal task or a return to mode "auto", until that task is most likely
+    again (q_nominal >= 0.5); then the chain's beta applies. Without it the turn of an
+    escape would go on for ~10 s after the way cleared."""
+    escape_vertical: bool = True
+    """Also escape vertically: with nominal D or U and that way blocked, turn toward the
+    freer horizontal side; with any other nominal, a close bottom or surface makes the
+    nominal task U or D (toward the freer vertical side)."""
+    escape_vertical_m: float = Field(default=0.3, gt=0.0, allow_inf_nan=False)
+    """The bottom (down sonar) or the surface (up sonar) is close below this range (m)."""
+
+
+class FuzzySection(Section):
+    """Settings of the fuzzy motion controller (services.planner.fuzzy, SPEC 5)."""
+
+    method: Literal["inverse", "centroid"] = "inverse"
+    """Defuzzification: the source's inverse method, or the standard Mamdani centroid."""
+    rules: Path | None = None
+    """A rule-base file; None = the built-in default (the source's 21 rules)."""
+
+
+class PlannerConfig(Section):
+    """All settings of the planner service."""
+
+    chain: ChainSection = Field(default_factory=lambda: ChainSection())
+    mission: MissionSection = Field(default_factory=lambda: MissionSection())
+    fuzzy: FuzzySection = Field(default_factory=lambda: FuzzySection())
+    rate_hz: float = Field(default=50.0, gt=0.0, allow_inf_nan=False)
+    """Control rate (Hz): one chain step and one fuzzy evaluation per cycle."""
+
+    @model_validator(mode="after")
+    def _escape_can_clear(self) -> PlannerConfig:
+        m, c = self.mission, self.chain
+        for key, dist in (
+            ("mission.escape_front_m", m.escape_front_m),
+            ("mission.escape_vertical_m", m.escape_vertical_m),
+        ):
+            if dist + m.escape_clear_m >= c.max_range:
+                raise ValueError(
+                    f"{key}={dist!r} + mission.escape_clear_m={m.escape_clear_m!r} must be "
+                    f"below chain.max_range={c.max_range!r} (m), or the way never clears"
+                )
+        return self
+
+    @classmethod
+    def source_exact(cls) -> PlannerConfig:
+        """Settings that reproduce the source's chain exactly: one step per call (no dt),
+        beta = return_beta = 0 (no return to mission), escape off; the SPEC's lambda and
+        ranges."""
+        return cls(
+            chain=ChainSection(beta=0.0, rate_independent=False),
+            mission=MissionSection(escape=False, escape_vertical=False, return_beta=0.0),
+        )
