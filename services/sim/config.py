@@ -115,6 +115,9 @@ class SensorConfig(Section):
     sonar_rings: Annotated[int, Field(ge=0, le=3)] = 1
     """Rings of rays around the axis (ring i at i/rings of the half-angle)."""
     sonar_rays_per_ring: Annotated[int, Field(ge=3, le=16)] = 6
+    sonar_max_incidence_deg: Annotated[float, Field(gt=0.0, le=90.0)] = 60.0
+    """A flat pool face (wall, bottom, surface) echoes only at incidence angles up to this
+    (deg, from its normal): smooth faces reflect specularly, away from the sonar."""
     sonar_mount_m: tuple[float, float, float, float, float, float] = (
         0.25,
         0.25,

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -37,6 +37,7 @@ Vec3 = tuple[Real, Real, Real]
 
 INF = math.inf
 _EPS = 1e-12
+_RayFn = Callable[[float, float, float, float, float, float], float]
 
 
 class _Model(BaseModel):
@@ -187,6 +188,7 @@ class World:
         ]
         self._sphs = [(n, *s.center, s.radius) for s, n in zip(spec.sphere, names[2], strict=True)]
         self.obstacle_names: tuple[str, ...] = (*names[0], *names[1], *names[2])
+        self._obstacles = self._scalar_obstacles()
         self._arrays()
         self._check()
 
@@ -210,6 +212,79 @@ class World:
                     )
                 seen.add(name)
                 dst.append(name)
+        return out
+
+    def _scalar_obstacles(self) -> list[tuple[str, float, float, float, float, _RayFn]]:
+        """Each obstacle's name, bounding sphere (centre, radius) and ray function."""
+        out: list[tuple[str, float, float, float, float, _RayFn]] = []
+        for name, cx, cy, cz, c, s, hx, hy, hz, br in self._boxes:
+
+            def box_ray(
+                ox: float,
+                oy: float,
+                oz: float,
+                dx: float,
+                dy: float,
+                dz: float,
+                cx: float = cx,
+                cy: float = cy,
+                cz: float = cz,
+                c: float = c,
+                s: float = s,
+                hx: float = hx,
+                hy: float = hy,
+                hz: float = hz,
+            ) -> float:
+                rx, ry = ox - cx, oy - cy
+                return _slab3(
+                    c * rx + s * ry,
+                    -s * rx + c * ry,
+                    oz - cz,
+                    c * dx + s * dy,
+                    -s * dx + c * dy,
+                    dz,
+                    hx,
+                    hy,
+                    hz,
+                )
+
+            out.append((name, cx, cy, cz, br, box_ray))
+        for name, cx, cy, r, z0, z1 in self._cyls:
+
+            def cyl_ray(
+                ox: float,
+                oy: float,
+                oz: float,
+                dx: float,
+                dy: float,
+                dz: float,
+                cx: float = cx,
+                cy: float = cy,
+                r: float = r,
+                z0: float = z0,
+                z1: float = z1,
+            ) -> float:
+                return _ray_cylinder(ox - cx, oy - cy, oz, dx, dy, dz, r, z0, z1)
+
+            half = (z1 - z0) / 2.0
+            out.append((name, cx, cy, z0 + half, math.hypot(r, half), cyl_ray))
+        for name, cx, cy, cz, r in self._sphs:
+
+            def sph_ray(
+                ox: float,
+                oy: float,
+                oz: float,
+                dx: float,
+                dy: float,
+                dz: float,
+                cx: float = cx,
+                cy: float = cy,
+                cz: float = cz,
+                r: float = r,
+            ) -> float:
+                return _ray_sphere(ox - cx, oy - cy, oz - cz, dx, dy, dz, r)
+
+            out.append((name, cx, cy, cz, r, sph_ray))
         return out
 
     def _check(self) -> None:
@@ -355,6 +430,82 @@ class World:
                 best, what = t, name
         return best, what
 
+    def cone_cast(
+        self,
+        origin: Vec3,
+        axis: Vec3,
+        rays: Callable[[], Sequence[Vec3]],
+        half_angle: float,
+        max_range: float,
+        max_incidence: float,
+    ) -> tuple[float, str]:
+        """Distance (m) from ``origin`` to the nearest surface inside a cone (a sonar's beam)
+        of ``half_angle`` (rad) around the unit ``axis``, and its name; (inf, '') if nothing
+        lies within ``max_range``.
+
+        The pool's flat faces (walls, bottom, surface) are specular reflectors: a face
+        returns an echo only from points seen at an incidence angle (ray to the face's
+        normal) of at most ``max_incidence`` (rad), and its nearest such point in the cone
+        is exact: with gamma the angle between the axis and the face's outward normal,
+        t = d / cos(max(0, gamma - half_angle)) when gamma - half_angle <= max_incidence
+        (d = perpendicular distance). An origin inside a wall or the bottom gives 0; one at
+        or above the surface hears no echo from the surface. Obstacles scatter: they are
+        sampled by the unit world-frame rays that ``rays()`` returns (the axis and rings
+        inside the cone; called only when a bounding sphere falls in the cone)."""
+        ox, oy, oz = origin
+        ax, ay, az = axis
+        ca, sa = math.cos(half_angle), math.sin(half_angle)
+        ci = math.cos(max_incidence)
+        lx, ly = self.to_pool(ox, oy)
+        c, s = self._pc, self._ps
+        best, what = INF, ""
+        # (distance to the face, cos of the angle between the axis and the face's outward
+        # normal = -inward), for +x, -x, +y, -y walls, bottom, surface.
+        axp = c * ax + s * ay
+        ayp = -s * ax + c * ay
+        for d, cg, name in (
+            (self._hl - lx, axp, "wall +x"),
+            (self._hl + lx, -axp, "wall -x"),
+            (self._hw - ly, ayp, "wall +y"),
+            (self._hw + ly, -ayp, "wall -y"),
+            (self.depth + oz, -az, "bottom"),
+            (-oz, az, "surface"),
+        ):
+            if d <= 0.0:
+                if name == "surface":
+                    continue
+                return 0.0, name
+            if cg >= ca:
+                t = d
+            else:
+                cos_off = cg * ca + math.sqrt(max(1.0 - cg * cg, 0.0)) * sa
+                if cos_off < ci or cos_off <= _EPS:
+                    continue
+                t = d / cos_off
+            if t < best:
+                best, what = t, name
+        limit = min(best, max_range)
+        world_rays: Sequence[Vec3] | None = None
+        for name, bx, by, bz, br, ray in self._obstacles:
+            vx, vy, vz = bx - ox, by - oy, bz - oz
+            dist = math.sqrt(vx * vx + vy * vy + vz * vz)
+            if dist - br >= limit:
+                continue
+            if dist > br:
+                cos_b = (vx * ax + vy * ay + vz * az) / dist
+                if math.acos(max(-1.0, min(1.0, cos_b))) > half_angle + math.asin(br / dist):
+                    continue
+            if world_rays is None:
+                world_rays = rays()
+            for dx, dy, dz in world_rays:
+                t = ray(ox, oy, oz, dx, dy, dz)
+                if t < best:
+                    best, what = t, name
+                    limit = min(best, max_range)
+        if best >= max_range:
+            return INF, ""
+        return best, what
+
     def raycast_many(
         self, origins: NDArray[np.float64], dirs: NDArray[np.float64]
     ) -> NDArray[np.float64]:
@@ -405,10 +556,12 @@ class World:
                 t1 = np.where(miss, -INF, t1)
                 z0, z1 = self._cz[:, 0:1], self._cz[:, 1:2]
                 zf = np.abs(dz) > _EPS
-                ta = np.where(zf, (z0 - oz) / dz, np.where((oz >= z0) & (oz <= z1), -INF, INF))
-                tb2 = np.where(zf, (z1 - oz) / dz, np.where((oz >= z0) & (oz <= z1), INF, -INF))
-            enter = np.maximum(t0, np.minimum(ta, tb2))
-            leave = np.minimum(t1, np.maximum(ta, tb2))
+                zin = (oz >= z0) & (oz <= z1)
+                ta, tb2 = (z0 - oz) / dz, (z1 - oz) / dz
+                zlo = np.where(zf, np.minimum(ta, tb2), np.where(zin, -INF, INF))
+                zhi = np.where(zf, np.maximum(ta, tb2), np.where(zin, INF, -INF))
+            enter = np.maximum(t0, zlo)
+            leave = np.minimum(t1, zhi)
             hit = leave >= np.maximum(enter, 0.0)
             tc = np.where(hit, np.maximum(enter, 0.0), INF)
             best = np.minimum(best, tc.min(axis=0))
@@ -589,10 +742,13 @@ def _slab_np(
     with np.errstate(divide="ignore", invalid="ignore"):
         for oi, di, hi in zip(o, d, h, strict=True):
             flat = np.abs(di) <= _EPS
-            t1 = np.where(flat, np.where(np.abs(oi) <= hi, -INF, INF), (-hi - oi) / di)
-            t2 = np.where(flat, np.where(np.abs(oi) <= hi, INF, -INF), (hi - oi) / di)
-            near = np.maximum(near, np.minimum(t1, t2))
-            far = np.minimum(far, np.maximum(t1, t2))
+            inside = np.abs(oi) <= hi
+            t1, t2 = (-hi - oi) / di, (hi - oi) / di
+            # A ray parallel to a slab: always in it (-inf, inf) or never (inf, -inf).
+            lo = np.where(flat, np.where(inside, -INF, INF), np.minimum(t1, t2))
+            up = np.where(flat, np.where(inside, INF, -INF), np.maximum(t1, t2))
+            near = np.maximum(near, lo)
+            far = np.minimum(far, up)
     hit = far >= np.maximum(near, 0.0)
     return np.where(hit, np.maximum(near, 0.0), INF)
 

@@ -1,0 +1,266 @@
+"""Sensor models of the simulated robot: sonar cones, IMU, pressure, encoders (pure).
+
+Every function takes the plant :class:`~services.sim.physics.State` and, where noise is
+drawn, a seeded ``numpy.random.Generator`` passed in: equal seeds give equal runs. Output
+is raw, in the firmware's units (docs/protocol.md), as a
+:class:`services.bridge.protocol.Sensors` frame.
+
+- Sonars F, B, L, R, D, U on the body axes +x, -x, +y, -y, -z, +z, mounted at l_k from the
+  centre. Each is a cone of half-angle alpha; its true range is the nearest echoing
+  surface in the cone (World.cone_cast): the pool's flat faces are specular, echoing
+  only at incidence <= ``sonar_max_incidence_deg`` (so a level sonar in a shallow pool
+  does not see the bottom at grazing angles), found exactly; obstacles are sampled by
+  rays (the axis plus rings at i/rings * alpha). A reading is
+  ``true + N(0, sigma_0 + sigma_rel * true)``; with probability ``p_lost`` the echo is lost;
+  a true range at or past 5 m (the maximum) is no echo (0xFFFF).
+- Timing: the sonars fire in turn F, B, L, R, D, U. A ping listens 2 s / c (c = 1480 m/s)
+  for its echo, or 2 s_max / c when there is none, then the next fires after a dead time.
+  The reading is dated when its echo returns, so each range carries its own age at frame
+  time. Pings completing between two frames use the geometry at the later frame's time
+  (the vehicle moves < 1 cm in a 20 ms frame).
+- IMU: gyro = body rates (p, q, r) + bias + N(0, sigma_g), 131 LSB per deg/s; accelerometer
+  = specific force f = a_body - R^T g_world (reads +1 g on z at rest, level), + N(0, sigma_a),
+  16384 LSB per g (g0 = 9.80665 m/s^2); both saturate at the int16 range.
+- Pressure: p_abs = p_atm + rho g depth + N(0, sigma_p), in Pa (an MS5837 reports Pa).
+- Encoders: floor(phi * R / (2 pi)) of each accumulated shaft angle phi, wrapped to int32.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.bridge.protocol import NO_ECHO, Sensors
+from services.sim.config import PlantConfig, SensorConfig
+from services.sim.physics import State, rotation
+from services.sim.world import World
+
+G0 = 9.80665
+"""Standard gravity for the accelerometer's LSB scale (m/s^2)."""
+ACCEL_LSB_PER_G = 16384.0
+GYRO_LSB_PER_DEG_S = 131.0
+
+SONAR_AXES: tuple[tuple[float, float, float], ...] = (
+    (1.0, 0.0, 0.0),
+    (-1.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0),
+    (0.0, -1.0, 0.0),
+    (0.0, 0.0, -1.0),
+    (0.0, 0.0, 1.0),
+)
+"""Body-frame unit axes of sonars F, B, L, R, D, U (docs/protocol.md order)."""
+
+_I16 = 32767
+_NEVER = -math.inf
+
+
+def _cone(
+    axis: tuple[float, float, float], half_angle: float, rings: int, per_ring: int
+) -> NDArray[np.float64]:
+    """Unit ray directions sampling a cone around ``axis`` (body frame)."""
+    a = np.asarray(axis, dtype=float)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(a, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    rays = [a]
+    for i in range(1, rings + 1):
+        th = half_angle * i / rings
+        for j in range(per_ring):
+            ph = 2.0 * math.pi * (j + 0.5 * (i % 2)) / per_ring
+            rays.append(math.cos(th) * a + math.sin(th) * (math.cos(ph) * e1 + math.sin(ph) * e2))
+    return np.array(rays)
+
+
+@dataclass(frozen=True, slots=True)
+class SonarState:
+    """Round-robin state of the six sonars.
+
+    ``index`` is the sonar whose ping is in flight, fired at ``fire_t`` (s) and due at
+    ``due_t`` (s) with the reading ``due_mm``; ``range_mm`` and ``done_t`` hold each
+    sonar's latest completed reading (mm, NO_ECHO = none) and when its echo returned (s).
+    """
+
+    index: int = 0
+    fire_t: float = 0.0
+    due_t: float = _NEVER
+    due_mm: int = NO_ECHO
+    range_mm: tuple[int, ...] = (NO_ECHO,) * 6
+    done_t: tuple[float, ...] = (_NEVER,) * 6
+
+
+class SensorModel:
+    """Sensor models of one vehicle in one world (constants only; see module docstring)."""
+
+    def __init__(self, cfg: SensorConfig, plant: PlantConfig, world: World | None) -> None:
+        self.cfg = cfg
+        self.plant = plant
+        self.world = world
+        self.rho = (
+            cfg.water_density_kg_m3
+            if cfg.water_density_kg_m3 is not None
+            else (world.rho if world is not None else 997.0)
+        )
+        alpha = math.radians(cfg.sonar_half_angle_deg)
+        self._half = alpha
+        self._max_inc = math.radians(cfg.sonar_max_incidence_deg)
+        rings = cfg.sonar_rings if alpha > 0 else 0
+        self._cones = [
+            [tuple(float(v) for v in d) for d in _cone(ax, alpha, rings, cfg.sonar_rays_per_ring)]
+            for ax in SONAR_AXES
+        ]
+        self.rays_per_sonar = len(self._cones[0])
+        self._listen_max = 2.0 * cfg.sonar_max_range_m / cfg.sound_speed_m_s
+
+    # ------------------------------------------------------------------- sonar
+    def true_ranges(self, s: State) -> tuple[float, ...]:
+        """Distance (m) from each sonar F..U (from its mounting point l_k u_k) to the
+        nearest echoing surface in its cone (World.cone_cast); inf when none lies within
+        the maximum range or without a world."""
+        world = self.world
+        if world is None:
+            return (math.inf,) * 6
+        r0, r1, r2 = rotation(s.roll, s.pitch, s.yaw)
+        out = []
+        for k, (bx, by, bz) in enumerate(SONAR_AXES):
+            ax = r0[0] * bx + r0[1] * by + r0[2] * bz
+            ay = r1[0] * bx + r1[1] * by + r1[2] * bz
+            az = r2[0] * bx + r2[1] * by + r2[2] * bz
+            m = self.cfg.sonar_mount_m[k]
+            cone = self._cones[k]
+
+            def rays(cone: list[tuple[float, ...]] = cone) -> list[tuple[float, float, float]]:
+                return [
+                    (
+                        r0[0] * x + r0[1] * y + r0[2] * z,
+                        r1[0] * x + r1[1] * y + r1[2] * z,
+                        r2[0] * x + r2[1] * y + r2[2] * z,
+                    )
+                    for x, y, z in cone
+                ]
+
+            d, _ = world.cone_cast(
+                (s.x + m * ax, s.y + m * ay, s.z + m * az),
+                (ax, ay, az),
+                rays,
+                self._half,
+                self.cfg.sonar_max_range_m,
+                self._max_inc,
+            )
+            out.append(d)
+        return tuple(out)
+
+    def _ping(self, true_m: float, rng: np.random.Generator) -> tuple[float, int]:
+        """Listening time (s) and reading (mm) of one ping with true range ``true_m``."""
+        c = self.cfg
+        lost = rng.random() < c.sonar_lost_echo_prob
+        noise = rng.standard_normal()
+        if lost or not true_m < c.sonar_max_range_m:
+            return self._listen_max, NO_ECHO
+        meas = true_m + noise * (c.sonar_noise_m + c.sonar_noise_rel * true_m)
+        if meas >= c.sonar_max_range_m:
+            return self._listen_max, NO_ECHO
+        listen = 2.0 * max(true_m, 0.0) / c.sound_speed_m_s
+        return listen, min(max(round(meas * 1000.0), 0), NO_ECHO - 1)
+
+    def advance_sonars(
+        self, st: SonarState, t: float, true_m: tuple[float, ...], rng: np.random.Generator
+    ) -> SonarState:
+        """Complete every ping whose echo is due at or before ``t`` (s) and fire the next
+        ones, in turn F, B, L, R, D, U; ``true_m`` are :meth:`true_ranges` at ``t``."""
+        index, fire_t, due_t, due_mm = st.index, st.fire_t, st.due_t, st.due_mm
+        rng_mm, done = list(st.range_mm), list(st.done_t)
+        if due_t == _NEVER:  # nothing in flight yet: fire the first ping
+            listen, due_mm = self._ping(true_m[index], rng)
+            due_t = fire_t + listen
+        dead = self.cfg.sonar_dead_time_s
+        while due_t <= t:
+            rng_mm[index], done[index] = due_mm, due_t
+            index = (index + 1) % 6
+            fire_t = due_t + dead
+            listen, due_mm = self._ping(true_m[index], rng)
+            due_t = fire_t + listen
+        return SonarState(index, fire_t, due_t, due_mm, tuple(rng_mm), tuple(done))
+
+    # -------------------------------------------------------------- IMU and rest
+    def imu(self, s: State, rng: np.random.Generator) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """Raw accelerometer and gyroscope x, y, z (LSB, body frame FLU)."""
+        c = self.cfg
+        g = self.plant.gravity_m_s2
+        cf, sf = math.cos(s.roll), math.sin(s.roll)
+        ct, st = math.cos(s.pitch), math.sin(s.pitch)
+        n = rng.standard_normal(6)
+        f = (
+            s.accel[0] - g * st,
+            s.accel[1] + g * ct * sf,
+            s.accel[2] + g * ct * cf,
+        )
+        k_a = ACCEL_LSB_PER_G / G0
+        accel = tuple(
+            min(max(round((f[i] + c.accel_noise_m_s2 * n[i]) * k_a), -_I16 - 1), _I16)
+            for i in range(3)
+        )
+        k_g = GYRO_LSB_PER_DEG_S * 180.0 / math.pi
+        rates = (s.p, s.q, s.r)
+        gyro = tuple(
+            min(
+                max(
+                    round((rates[i] + c.gyro_bias_rad_s[i] + c.gyro_noise_rad_s * n[3 + i]) * k_g),
+                    -_I16 - 1,
+                ),
+                _I16,
+            )
+            for i in range(3)
+        )
+        return accel, gyro
+
+    def pressure(self, s: State, rng: np.random.Generator) -> int:
+        """Raw pressure: absolute pressure at the hull centre (Pa), p_atm + rho g depth."""
+        p = (
+            self.plant.atmospheric_pressure_pa
+            + self.rho * self.plant.gravity_m_s2 * max(s.depth, 0.0)
+            + self.cfg.pressure_noise_pa * rng.standard_normal()
+        )
+        return min(max(round(p), 0), 0xFFFF_FFFF)
+
+    def encoders(self, s: State) -> tuple[int, int, int]:
+        """Encoder counts floor(phi R / (2 pi)) of the thrust, steer, ballast shafts (i32)."""
+        k = self.cfg.encoder_ppr / (2.0 * math.pi)
+        out = []
+        for phi in s.angle:
+            n = math.floor(phi * k)
+            out.append((n + 0x8000_0000) % 0x1_0000_0000 - 0x8000_0000)
+        return out[0], out[1], out[2]
+
+    # ------------------------------------------------------------------- frame
+    def frame(
+        self,
+        s: State,
+        sonar: SonarState,
+        seq: int,
+        t: float,
+        flags: int,
+        rng: np.random.Generator,
+    ) -> Sensors:
+        """One SENSORS frame at device time ``t`` (s) from the plant state and the sonars'
+        latest readings (advance them to ``t`` first with :meth:`advance_sonars`)."""
+        t_ms = math.floor(t * 1000.0 + 1e-6)
+        ages = tuple(
+            NO_ECHO if d == _NEVER else min(max(math.floor((t - d) * 1000.0 + 1e-6), 0), NO_ECHO)
+            for d in sonar.done_t
+        )
+        accel, gyro = self.imu(s, rng)
+        return Sensors(
+            seq=seq & 0xFFFF,
+            t_ms=t_ms & 0xFFFF_FFFF,
+            sonar_mm=sonar.range_mm,  # type: ignore[arg-type]
+            sonar_age_ms=ages,  # type: ignore[arg-type]
+            accel=accel,  # type: ignore[arg-type]
+            gyro=gyro,  # type: ignore[arg-type]
+            pressure=self.pressure(s, rng),
+            encoders=self.encoders(s),
+            flags=flags & 0xFFFF,
+        )
