@@ -13,12 +13,15 @@ motors, (roll, pitch, yaw) for attitude, (x, y, z) for vectors.
 
 from __future__ import annotations
 
-from typing import Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 import msgspec
 
 SONARS = ("F", "B", "L", "R", "D", "U")
 """Sonar order on the wire and in every list of six: front, back, left, right, down, up."""
+
+MOTORS = ("thrust", "steer", "ballast")
+"""Motor order in every triple: propulsion, steering, ballast piston."""
 
 STATES = ("S", "F", "B", "L", "R", "D", "U")
 """The chain's seven states: stop, forward, backward, left, right, dive, rise."""
@@ -202,7 +205,7 @@ class SimTruth(Message, kw_only=True):
 M = TypeVar("M", bound=Message)
 
 _encoder = msgspec.json.Encoder()
-_decoders: dict[type, msgspec.json.Decoder] = {}  # type: ignore[type-arg]
+_decoders: dict[type, msgspec.json.Decoder[Any]] = {}
 
 
 def encode(msg: Message) -> bytes:
@@ -215,4 +218,4 @@ def decode(data: bytes | bytearray | memoryview, kind: type[M]) -> M:
     dec = _decoders.get(kind)
     if dec is None:
         dec = _decoders[kind] = msgspec.json.Decoder(kind)
-    return dec.decode(data)  # type: ignore[no-any-return]
+    return dec.decode(data)

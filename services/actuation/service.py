@@ -1,0 +1,161 @@
+"""The actuation service: arbitration, limits and the motor model between the planner
+(and the operator) and the bridge.
+
+It wakes on every planner command, teleop message and e-stop request, and at least every
+``TICK_S`` otherwise, so staleness is noticed on time even when nothing arrives (a dead
+planner means neutral within ``planner_stale_s`` + ``TICK_S``). Every decision is made by
+:func:`~services.actuation.arbitration.arbitrate` (pure); what it returns is exactly what
+is published on ``actuation/command``, the only stream the bridge turns into MOTORS frames.
+The latched e-stop state is re-published every ``estop_republish_s``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from typing import TypeVar
+
+from services.actuation.arbitration import EstopLatch, SpeedRequest, TeleopLease, arbitrate
+from services.actuation.motor_model import MotorModel, default_models, load_calibration
+from services.common.bus import CONTROL, Bus, Subscription
+from services.common.messages import (
+    ActuationCommand,
+    EstimatedState,
+    EstopRequest,
+    Mode,
+    PlannerCommand,
+    TeleopCommand,
+)
+from services.config import RobotConfig
+
+log = logging.getLogger(__name__)
+
+M = TypeVar("M", EstimatedState, PlannerCommand, TeleopCommand, EstopRequest)
+
+TICK_S = 0.02
+"""Longest time between two published commands (s)."""
+
+
+def _now() -> float:
+    return time.monotonic()
+
+
+class Actuator:
+    """The service's state between wake-ups; :meth:`decide` is one arbitration."""
+
+    def __init__(self, cfg: RobotConfig, models: dict[str, MotorModel]) -> None:
+        self.cfg = cfg.actuation
+        self.models = models
+        self.estop = EstopLatch()
+        self.lease = TeleopLease(self.cfg.teleop_ttl_s, self.cfg.teleop_max_ttl_s)
+        self.planner: SpeedRequest | None = None
+        self.planner_msg: PlannerCommand | None = None
+        self.mode: Mode = cfg.planner.mission.mode
+        self.state: EstimatedState | None = None
+        self.state_s: float | None = None
+        self.last_source = ""
+        self.last_reason = ""
+
+    def on_planner(self, msg: PlannerCommand, now: float) -> None:
+        self.planner_msg = msg
+        self.planner = SpeedRequest(msg.thrust, msg.steer, msg.ballast, now)
+        self.mode = msg.mode
+
+    def on_state(self, msg: EstimatedState, now: float) -> None:
+        self.state, self.state_s = msg, now
+
+    def decide(self, now: float) -> ActuationCommand:
+        """Arbitrate at ``now`` and return the bus message to publish."""
+        st = self.state
+        res = arbitrate(
+            self.cfg,
+            self.models,
+            now_s=now,
+            mode=self.mode,
+            estop=self.estop,
+            teleop=self.lease.request,
+            planner=self.planner,
+            sensing_s=self.state_s,
+            depth_m=st.depth_m if st is not None else None,
+        )
+        ref = self.planner_msg if res.source == "auto" and self.planner_msg else st
+        msg = res.to_message(ref.seq, ref.t_ms, ref.rx_ns) if ref is not None else res.to_message()
+        if (res.source, res.reason) != (self.last_source, self.last_reason):
+            log.info("command source=%s reason=%r pwm=%s", res.source, res.reason, list(res.pwm))
+            self.last_source, self.last_reason = res.source, res.reason
+        return msg
+
+
+def load_models(cfg: RobotConfig) -> dict[str, MotorModel]:
+    path = cfg.actuation.calibration_file
+    return dict(load_calibration(path)) if path is not None else dict(default_models())
+
+
+async def run(cfg: RobotConfig) -> None:
+    """Arbitrate and publish motor commands until cancelled."""
+    keys = cfg.keys
+    act = Actuator(cfg, load_models(cfg))
+    async with Bus(cfg.bus, keys, "actuation") as bus:
+        planner = bus.subscribe(keys.planner_command, PlannerCommand, latest=True)
+        states = bus.subscribe(keys.state, EstimatedState, latest=True)
+        teleop = bus.subscribe(keys.teleop, TeleopCommand, maxsize=32)
+        estop_req = bus.subscribe(keys.estop_request, EstopRequest, maxsize=32)
+        out = bus.publisher(keys.actuation_command, CONTROL)
+        estop_out = bus.publisher(keys.estop, CONTROL)
+        wake = asyncio.Event()
+
+        def publish_estop() -> None:
+            estop_out.put(act.estop.to_message())
+
+        async def pump(
+            sub: Subscription[M], handle: Callable[[M, float], None], wakes: bool = True
+        ) -> None:
+            async for msg in sub:
+                handle(msg, _now())
+                if wakes:
+                    wake.set()
+
+        def on_teleop(msg: TeleopCommand, now: float) -> None:
+            res = act.lease.handle(msg, now)
+            if not res.accepted:
+                log.info("teleop_refused client=%s reason=%s", msg.client, res.reason)
+
+        def on_estop(msg: EstopRequest, now: float) -> None:
+            changed = (
+                act.estop.engage(now, msg.source, msg.reason)
+                if msg.engage
+                else act.estop.clear(now)
+            )
+            if changed:
+                log.warning(
+                    "estop engaged=%s source=%s reason=%r",
+                    act.estop.engaged,
+                    msg.source,
+                    msg.reason,
+                )
+            publish_estop()
+
+        async def control() -> None:
+            while True:
+                try:
+                    async with asyncio.timeout(TICK_S):
+                        await wake.wait()
+                except TimeoutError:
+                    pass
+                wake.clear()
+                out.put(act.decide(_now()))
+
+        async def estop_beacon() -> None:
+            while True:
+                publish_estop()
+                await asyncio.sleep(cfg.actuation.estop_republish_s)
+
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(pump(planner, act.on_planner), name="planner")
+            tg.create_task(pump(states, act.on_state, wakes=False), name="state")
+            tg.create_task(pump(teleop, on_teleop), name="teleop")
+            tg.create_task(pump(estop_req, on_estop), name="estop")
+            tg.create_task(control(), name="control")
+            tg.create_task(estop_beacon(), name="estop-beacon")
