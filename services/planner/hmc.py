@@ -95,6 +95,10 @@ def most_likely(q: Sequence[float] | np.ndarray) -> tuple[str, str]:
     vals = [float(x) for x in q]
     if len(vals) != 7:
         raise ValueError(f"q must have 7 entries (S,F,B,L,R,D,U), got {len(vals)}")
+    return _top2(vals)
+
+
+def _top2(vals: list[float]) -> tuple[str, str]:
     # Strict '>' keeps the earlier index on ties.
     i1 = 0
     for i in range(1, 7):
@@ -232,6 +236,10 @@ class MarkovPredictor:
     def q(self) -> np.ndarray:
         """A copy of the current probability vector (S, F, B, L, R, D, U)."""
         return np.array(self._q)
+
+    def prob(self, task: str) -> float:
+        """The current probability of one state (by letter), without copying q."""
+        return self._q[_check_task(task, "state")]
 
     def reset(self, q: Sequence[float] | np.ndarray | None = None) -> None:
         """Set the state to ``q`` (normalised) or, by default, to the nominal task."""
@@ -375,4 +383,4 @@ class MarkovPredictor:
 
     def most_likely(self, q: Sequence[float] | np.ndarray | None = None) -> tuple[str, str]:
         """(most, second) of ``q`` or of the predictor's state; ties by ``STATES`` order."""
-        return most_likely(self._q if q is None else q)
+        return _top2(self._q) if q is None else most_likely(q)

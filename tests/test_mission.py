@@ -1,0 +1,369 @@
+"""Tests of the mission layer (services.planner.mission) and the planner settings."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from services.planner.config import ChainSection, MissionSection, PlannerConfig
+from services.planner.hmc import MarkovPredictor
+from services.planner.mission import Mission, MissionOutput
+
+# -- a small 2D kinematic model: enough to close the loop around the chain ----------------
+
+Segment = tuple[float, float, float, float]
+
+
+def ray(px: float, py: float, ang: float, walls: list[Segment], max_r: float = 5.0) -> float | None:
+    """Range (m) along a ray to the nearest wall segment, None beyond max_r (no echo)."""
+    dx, dy = math.cos(ang), math.sin(ang)
+    best = math.inf
+    for x1, y1, x2, y2 in walls:
+        ex, ey = x2 - x1, y2 - y1
+        den = dx * ey - dy * ex
+        if abs(den) < 1e-12:
+            continue
+        t = ((x1 - px) * ey - (y1 - py) * ex) / den
+        u = ((x1 - px) * dy - (y1 - py) * dx) / den
+        if t > 0 and 0 <= u <= 1:
+            best = min(best, t)
+    return best if best < max_r else None
+
+
+@dataclass
+class Run:
+    t: list[float] = field(default_factory=list)
+    x: list[float] = field(default_factory=list)
+    psi: list[float] = field(default_factory=list)
+    front: list[float | None] = field(default_factory=list)
+    out: list[MissionOutput] = field(default_factory=list)
+
+
+def drive(mission: Mission, walls: list[Segment], seconds: float, hz: float = 50.0) -> Run:
+    """Move a point robot by the most likely state: F/B at +-0.25 m/s, L/R turn at
+    +-0.6 rad/s creeping forward at 0.05 m/s (the fuzzy rules 4, 7, 10, 13 in kind)."""
+    x = y = psi = 0.0
+    dt = 1.0 / hz
+    run = Run()
+    for n in range(round(seconds * hz)):
+        t = n * dt
+        ranges = {
+            "F": ray(x, y, psi, walls),
+            "B": ray(x, y, psi + math.pi, walls),
+            "L": ray(x, y, psi + math.pi / 2, walls),
+            "R": ray(x, y, psi - math.pi / 2, walls),
+        }
+        out = mission.update(ranges, t)
+        v = {"F": 0.25, "B": -0.25, "L": 0.05, "R": 0.05}.get(out.most, 0.0)
+        w = {"L": 0.6, "R": -0.6}.get(out.most, 0.0)
+        x += v * math.cos(psi) * dt
+        y += v * math.sin(psi) * dt
+        psi += w * dt
+        run.t.append(t)
+        run.x.append(x)
+        run.psi.append(psi)
+        run.front.append(ranges["F"])
+        run.out.append(out)
+    return run
+
+
+WALL: list[Segment] = [(3.0, -10.0, 3.0, 10.0)]  # head-on, 3 m ahead
+LEFT_FREER: list[Segment] = [(-10.0, 4.8, 3.0, 4.8), (-10.0, -3.5, 3.0, -3.5)]
+RIGHT_FREER: list[Segment] = [(-10.0, 3.5, 3.0, 3.5), (-10.0, -4.8, 3.0, -4.8)]
+
+
+@pytest.mark.parametrize(
+    ("sides", "turn", "sign"), [(LEFT_FREER, "L", 1.0), (RIGHT_FREER, "R", -1.0)]
+)
+def test_wall_head_on_turns_to_the_freer_side_then_goes_forward(
+    sides: list[Segment], turn: str, sign: float
+) -> None:
+    run = drive(Mission(), WALL + sides, seconds=20.0)
+    other = "R" if turn == "L" else "L"
+    most = [o.most for o in run.out]
+    # approach: forward while the wall is far
+    assert all(m == "F" for m in most[:150])  # first 3 s
+    # escape starts with the front under 2 m, toward the freer side only
+    i_esc = next(i for i, o in enumerate(run.out) if o.escape)
+    assert run.out[i_esc].escape == "front_blocked"
+    front = run.front[i_esc]
+    assert front is not None and 1.9 < front < 2.0
+    assert {o.nominal for o in run.out if o.escape} == {turn}
+    assert turn in most
+    assert other not in most[: i_esc + 250]  # the first 5 s of the escape
+    # the robot really turned that way (more than 60 degrees) and never came close
+    i_turned = next(i for i, p in enumerate(run.psi) if sign * p > math.radians(60))
+    assert i_turned > i_esc
+    assert min(f for f in run.front if f is not None) > 1.5
+    # back to forward with the front clear, q_F > 0.5, within 4 s of the front clearing
+    clear = [f is None or f >= 2.3 for f in run.front]
+    i_clear = next(i for i in range(i_esc, len(run.t)) if clear[i])
+    i_fwd = next(
+        i
+        for i in range(i_clear, len(run.t))
+        if run.out[i].most == "F" and run.out[i].q[1] > 0.5 and not run.out[i].escape
+    )
+    assert run.t[i_fwd] - run.t[i_clear] < 4.0
+    assert clear[i_fwd]
+
+
+def test_without_escape_the_source_chain_backs_off_and_returns_forever() -> None:
+    """The SPEC's gap: with escape off nothing turns the robot from a wall ahead."""
+    cfg = PlannerConfig(mission=MissionSection(escape=False))
+    run = drive(Mission(cfg), WALL + LEFT_FREER, seconds=40.0)
+    most = [o.most for o in run.out]
+    assert set(most) == {"F", "B"}
+    assert max(abs(p) for p in run.psi) == 0.0
+    switches = sum(1 for a, b in itertools.pairwise(most) if a != b)
+    assert switches >= 4  # back and forth
+
+
+def test_escape_side_hysteresis_keeps_the_last_side_when_sides_are_equal() -> None:
+    cfg = PlannerConfig(mission=MissionSection(escape_hold_s=0.0, escape_release_s=0.0))
+    m = Mission(cfg)
+    t = 0.0
+    # right clearly freer: escape right
+    out = m.update({"F": 1.0, "L": 1.0, "R": 3.0}, t)
+    assert (out.nominal, out.escape) == ("R", "front_blocked")
+    # side ranges swap by less than the margin mid-escape: the side is kept
+    t += 0.02
+    assert m.update({"F": 1.0, "L": 1.2, "R": 1.1}, t).nominal == "R"
+    # front clears: back to the mission
+    t += 0.02
+    out = m.update({"F": 3.0, "L": 1.2, "R": 1.1}, t)
+    assert (out.nominal, out.escape) == ("F", "")
+    # a new escape with nearly equal sides (within 0.3 m) starts on the previous side
+    t += 0.02
+    assert m.update({"F": 1.0, "L": 2.2, "R": 2.0}, t).nominal == "R"
+
+
+def test_escape_hold_and_release_times() -> None:
+    cfg = PlannerConfig(mission=MissionSection(escape_hold_s=0.5, escape_release_s=1.0))
+    m = Mission(cfg)
+    hz = 50
+    reasons = []
+    for n in range(6 * hz):
+        t = n / hz
+        front = 1.0 if 1.0 <= t < 3.0 else None  # blocked for 2 s
+        reasons.append(m.update({"F": front, "R": 1.0}, t).escape)
+    first = reasons.index("front_blocked") / hz
+    last = (len(reasons) - 1 - reasons[::-1].index("front_blocked")) / hz
+    assert first == pytest.approx(1.5, abs=1.5 / hz)  # 1.0 s + hold 0.5 s
+    assert last == pytest.approx(3.0 + 1.0, abs=1.5 / hz)  # clear at 3 s + release 1 s
+    # a one-off short echo (under the hold time) never starts an escape
+    m = Mission(cfg)
+    outs = [m.update({"F": 0.5 if n < 10 else None}, n / hz) for n in range(100)]
+    assert not any(o.escape for o in outs)
+
+
+def test_return_to_mission_after_obstacles_clear_within_stated_time() -> None:
+    """Obstacle 0.5 m ahead for 3 s, then no echo at all.
+
+    No echo: the motion rows of P are the identity and stop's row is 0, so each cycle
+    scales q_S by (1 - a), renormalises by 1 / (1 - a q_S), then blends b toward F. The
+    rest O = 1 - q_F - q_S thus obeys O0 (1-b)^(t/T) <= O(t) <= O0 (1-b)^(t/T) / Pi with
+    Pi = prod(1 - a q_S,k) >= 1 - q_S(0) / (1 - q_S(0)), and 1 - q_F = q_S + O.
+    With escape: the escape lasts escape_release_s = 1 s after the front clears, then
+    return_beta = 0.5 per T = 1 s brings q_F above 0.5 within 1 s whatever q_F was:
+    stated bound 1 + 1 s + 2 cycles = 2.04 s.
+    Without escape only the chain's beta = 0.05 returns: q_F > 0.5 after a time between
+    T ln(0.5 / O0) / ln 0.95 and T ln(0.5 (1 - q_S0 / (1 - q_S0)) / (1 - q_F0)) / ln 0.95
+    (7.7 s and 11.8 s here; 13.5 s from q_F = 0 without stop mass).
+    """
+    hz = 50
+    for escape in (True, False):
+        m = Mission(PlannerConfig(mission=MissionSection(escape=escape)))
+        for n in range(3 * hz):
+            out = m.update({"F": 0.5}, n / hz)
+        assert out.most == ("L" if escape else "B")
+        qs0, qf0 = out.q[0], out.q[1]
+        n0 = n = 3 * hz
+        while not (out.most == "F" and out.q[1] > 0.5):
+            out = m.update({}, n / hz)
+            n += 1
+            assert n < 60 * hz
+        took = (n - n0) / hz  # time of the first cycle that meets the goal, after clearing
+        if escape:
+            assert 1.0 < took <= 2.04
+        else:
+            lo = math.log(0.5 / (1 - qf0 - qs0)) / math.log(0.95)
+            hi = math.log(0.5 * (1 - qs0 / (1 - qs0)) / (1 - qf0)) / math.log(0.95)
+            assert lo - 0.02 <= took <= hi + 0.02
+
+
+def test_no_echo_anywhere_keeps_forward() -> None:
+    m = Mission()
+    for n in range(60 * 50):
+        out = m.update({}, n / 50)
+        assert out.most == "F"
+        assert out.escape == ""
+    np.testing.assert_array_equal(out.q, [0, 1, 0, 0, 0, 0, 0])
+    m = Mission()
+    for n in range(500):
+        out = m.update([None] * 6, n / 50)
+    np.testing.assert_array_equal(out.q, [0, 1, 0, 0, 0, 0, 0])
+
+
+# -- vertical -----------------------------------------------------------------------------
+
+
+def test_diving_onto_the_bottom_escapes_to_the_freer_side() -> None:
+    cfg = PlannerConfig(mission=MissionSection(nominal="D", escape_hold_s=0.0))
+    m = Mission(cfg)
+    out = m.update({"D": 2.0, "L": 1.0}, 0.0)
+    assert (out.nominal, out.escape) == ("D", "")
+    out = m.update({"D": 0.2, "L": 1.0, "R": 4.0}, 0.02)
+    assert (out.nominal, out.escape) == ("R", "down_blocked")
+    for n in range(2, 100):
+        out = m.update({"D": 0.2, "L": 1.0, "R": 4.0}, n * 0.02)
+    assert out.most == "R"
+
+
+def test_rising_into_the_surface_escapes_to_the_freer_side() -> None:
+    cfg = PlannerConfig(mission=MissionSection(nominal="U", escape_hold_s=0.0))
+    m = Mission(cfg)
+    out = m.update({"U": 0.2, "L": 4.0, "R": 1.0}, 0.0)
+    assert (out.nominal, out.escape) == ("L", "up_blocked")
+
+
+@pytest.mark.parametrize(
+    ("ranges", "task", "reason"),
+    [({"D": 0.2, "U": 1.5}, "U", "bottom_close"), ({"U": 0.2, "D": 1.5}, "D", "surface_close")],
+)
+def test_close_bottom_or_surface_pushes_the_other_way(
+    ranges: dict[str, float], task: str, reason: str
+) -> None:
+    m = Mission(PlannerConfig(mission=MissionSection(escape_hold_s=0.0)))
+    for n in range(100):
+        out = m.update(ranges, n * 0.02)
+    assert (out.nominal, out.escape) == (task, reason)
+    assert out.most == task
+    # both close: nowhere to go vertically, no push
+    m = Mission(PlannerConfig(mission=MissionSection(escape_hold_s=0.0)))
+    assert m.update({"U": 0.2, "D": 0.25}, 0.0).escape == ""
+
+
+def test_front_escape_has_priority_over_the_vertical_push() -> None:
+    m = Mission(PlannerConfig(mission=MissionSection(escape_hold_s=0.0)))
+    out = m.update({"F": 1.0, "D": 0.2, "U": 2.0, "R": 1.0}, 0.0)
+    assert (out.nominal, out.escape) == ("L", "front_blocked")
+
+
+# -- modes and run-time settings ----------------------------------------------------------
+
+
+def test_modes_and_nominal_at_run_time() -> None:
+    m = Mission()
+    m.update({}, 0.0)
+    m.set_mode("hold")
+    out = m.update({"F": 0.3}, 0.02)
+    np.testing.assert_array_equal(out.q, [1, 0, 0, 0, 0, 0, 0])
+    assert (out.most, out.nominal, out.mode, out.escape) == ("S", "S", "hold", "hold")
+    m.set_mode("auto")  # continues from the state before hold
+    out = m.update({}, 0.04)
+    assert out.most == "F"
+    m.set_nominal("D")
+    assert m.nominal == "D"
+    for n in range(3, 200):
+        out = m.update({}, n * 0.02)
+    assert (out.most, out.nominal) == ("D", "D")
+    m.set_mode("manual")
+    m.set_nominal("F")
+    for n in range(200, 400):
+        out = m.update({"F": 1.0, "R": 1.0}, n * 0.02)
+        assert out.escape == ""  # never escapes in manual
+    assert out.mode == "manual"
+    with pytest.raises(ValueError, match="'dance'"):
+        m.set_mode("dance")
+    with pytest.raises(ValueError, match="'X'"):
+        m.set_nominal("X")
+
+
+def test_new_nominal_is_reached_in_return_time() -> None:
+    """set_nominal starts a return at return_beta = 0.5 per s: q_D > 0.5 within 1 s."""
+    m = Mission()
+    m.update({}, 0.0)
+    m.set_nominal("D")
+    n = 1
+    while m.update({}, n * 0.02).most != "D":
+        n += 1
+    assert (n - 1) * 0.02 <= 1.0 + 0.02
+
+
+def test_20_and_50_hz_agree() -> None:
+    """Escape timers are in seconds and the chain is rate-independent, so the same
+    approach seen at 20 and 50 Hz gives the same q at common times (within the chain's
+    first-order tolerance of tests/test_hmc.py, 0.021) unless a latch fires one cycle
+    apart; a fixed scripted schedule avoids that race."""
+    qs = {}
+    for hz in (20, 50):
+        m = Mission()
+        trace = []
+        for n in range(10 * hz):
+            t = n / hz
+            front = max(0.5, 3.0 - 0.25 * t) if t < 6 else None
+            out = m.update({"F": front, "L": 3.0, "R": 2.0}, t)
+            if n % (hz // 10) == 0:
+                trace.append(out.q)
+        qs[hz] = np.array(trace)
+    assert np.max(np.abs(qs[20] - qs[50])) < 0.05
+
+
+def test_source_exact_settings_reproduce_the_chain() -> None:
+    """One step per call, no return, no escape: the output is P q / sum(P q) each call."""
+    m = Mission.from_config(PlannerConfig.source_exact())
+    ref = MarkovPredictor(beta=0.0)
+    q = ref.q
+    for n, ranges in enumerate([{"F": 0.25, "U": 0.3}, {"F": 1.0}, {"L": 0.5}, {}]):
+        out = m.update(ranges, n * 3.0)
+        P = ref.transition_matrix(ranges)
+        q = P @ q / (P @ q).sum()
+        np.testing.assert_allclose(out.q, q, rtol=0, atol=1e-12)
+
+
+def test_dt_from_the_clock() -> None:
+    """dt is the time between calls; a clock stepping back counts as no time."""
+    m = Mission(PlannerConfig(mission=MissionSection(escape=False)))
+    ref = MarkovPredictor(beta=0.05)
+    for t, dt in ((0.0, 0.02), (0.1, 0.1), (0.05, 0.0), (0.3, 0.2)):
+        np.testing.assert_allclose(
+            m.update({"F": 1.0}, t).q, ref.step({"F": 1.0}, dt=dt), rtol=0, atol=1e-12
+        )
+    with pytest.raises(ValueError, match="t_s=nan"):
+        m.update({}, math.nan)
+
+
+# -- settings -----------------------------------------------------------------------------
+
+
+def test_config_defaults_and_errors() -> None:
+    cfg = PlannerConfig()
+    assert cfg.rate_hz == 50.0
+    assert cfg.chain.lam == dict.fromkeys("FBLRDU", 1.0)
+    assert (cfg.chain.max_range, cfg.chain.min_range, cfg.chain.T) == (5.0, 0.05, 1.0)
+    assert cfg.chain.rate_independent is True
+    assert (cfg.mission.nominal, cfg.mission.mode, cfg.mission.escape) == ("F", "auto", True)
+    assert (cfg.fuzzy.method, cfg.fuzzy.rules) == ("inverse", None)
+    assert ChainSection.model_validate({"lam": 0.5}).lam == dict.fromkeys("FBLRDU", 0.5)
+    assert ChainSection(lam={"F": 2.0}).lam["B"] == 1.0
+    with pytest.raises(ValidationError, match=r"lam\.F=-1\.0"):
+        ChainSection(lam={"F": -1.0})
+    with pytest.raises(ValidationError, match="input_value='X'"):
+        ChainSection.model_validate({"lam": {"X": 1.0}})
+    with pytest.raises(ValidationError, match=r"min_range=6\.0"):
+        ChainSection(min_range=6.0)
+    with pytest.raises(ValidationError, match="beta"):
+        ChainSection(beta=1.5)
+    with pytest.raises(ValidationError, match="bogus"):
+        MissionSection(bogus=1)  # type: ignore[call-arg]
+    with pytest.raises(ValidationError, match="input_value='dance'"):
+        MissionSection(mode="dance")  # type: ignore[arg-type]
+    with pytest.raises(ValidationError, match=r"escape_front_m=4\.8"):
+        PlannerConfig(mission=MissionSection(escape_front_m=4.8))
+    src = PlannerConfig.source_exact()
+    assert (src.chain.beta, src.chain.rate_independent, src.mission.escape) == (0.0, False, False)
