@@ -38,6 +38,10 @@ class _Server(uvicorn.Server):
         yield
 
 
+class DashboardStartError(RuntimeError):
+    """The app's startup (bus, viser) failed."""
+
+
 class PortBusyError(RuntimeError):
     """The page/API port is already taken."""
 
@@ -119,6 +123,10 @@ async def run(cfg: RobotConfig) -> None:
     serve = asyncio.create_task(server.serve(sockets=[sock]), name="uvicorn")
     try:
         await asyncio.shield(serve)
+        if not server.started:  # uvicorn logs a failed startup and returns quietly
+            raise DashboardStartError(
+                "dashboard did not start (lifespan startup failed, see the error above)"
+            )
     except asyncio.CancelledError:
         # main_entry cancels us on SIGINT/SIGTERM: let uvicorn finish its orderly shutdown
         # (connections, then the lifespan's finally: viser and bus closed).
