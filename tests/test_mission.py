@@ -95,7 +95,7 @@ def test_wall_head_on_turns_to_the_freer_side_then_goes_forward(
     assert front is not None and 1.9 < front < 2.0
     assert {o.nominal for o in run.out if o.escape} == {turn}
     assert turn in most
-    assert other not in most[: i_esc + 250]  # the first 5 s of the escape
+    assert other not in most  # never toward the side with less room
     # the robot really turned that way (more than 60 degrees) and never came close
     i_turned = next(i for i, p in enumerate(run.psi) if sign * p > math.radians(60))
     assert i_turned > i_esc
