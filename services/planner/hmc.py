@@ -166,7 +166,7 @@ class MarkovPredictor:
             )
         self._lam = self._check_lam(lam)
         self._beta = beta
-        self._beta_cache: tuple[float, float] = (math.nan, 0.0)  # (dt, beta_eff)
+        self._beta_cache: tuple[float, float] = (math.nan, 0.0)  # (dt / T, beta_eff)
         self.T = T
         self.max_range = max_range
         self.min_range = min_range
@@ -298,11 +298,12 @@ class MarkovPredictor:
         """The blend weight of one step: beta (dt=None) or 1 - (1 - beta)^(dt / T)."""
         if dt is None:
             return self._beta
-        cached_dt, b = self._beta_cache
-        if dt != cached_dt:
+        x = dt / self.T  # keyed by dt / T so that a change of T is seen
+        cached_x, b = self._beta_cache
+        if x != cached_x:
             self._rate(dt)  # validates dt
-            b = 1.0 - (1.0 - self._beta) ** (dt / self.T)
-            self._beta_cache = (dt, b)
+            b = 1.0 - (1.0 - self._beta) ** x
+            self._beta_cache = (x, b)
         return b
 
     def step(
