@@ -12,6 +12,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
+from schemathesis.core.result import Ok
 
 from tests.conftest import Procs
 from tests.test_dashboard_api import start_dashboard, start_router
@@ -47,6 +48,7 @@ def fuzz_every_operation(base: str, headers: dict[str, str], must_refuse: bool) 
     schema = schemathesis.openapi.from_url(base + "/openapi.json")
     labels = []
     for result in schema.get_all_operations():
+        assert isinstance(result, Ok), f"schema has an invalid operation: {result}"
         op = result.ok()
         labels.append(op.label)
 
