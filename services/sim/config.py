@@ -169,6 +169,10 @@ class DeviceConfig(Section):
     """|pwm| at or below this commands zero speed."""
     motor_sign: tuple[int, int, int] = (1, 1, 1)
     """Spin direction of thrust, steer, ballast motor for a positive PWM word (+1 / -1)."""
+    reset_on_open: bool = True
+    """Reboot (HELLO) when a host opens the pty, as an Uno resets on DTR."""
+    boot_delay_ms: Annotated[int, Field(ge=0, le=5000)] = 100
+    """Silence after such a reset before HELLO (a real Uno's bootloader: 1-2 s)."""
     truth_rate_hz: Annotated[float, Field(gt=0.0, le=200.0)] = 25.0
     firmware_name: Annotated[str, Field(max_length=16)] = "auv-sim"
     pty_link: Path | None = None

@@ -24,6 +24,7 @@ import os
 import termios
 import tty
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -253,8 +254,10 @@ async def _run(
     t0: float,
     on_truth: TruthCallback | None,
     stop: asyncio.Event | None,
+    on_tick: Callable[[float], None] | None = None,
 ) -> None:
-    """Step the device in real time (one physics period per tick) until ``stop``."""
+    """Step the device in real time (one physics period per tick) until ``stop``;
+    ``on_tick(now)`` runs first in every tick."""
     loop = asyncio.get_running_loop()
     tick = 1.0 / dev.cfg.device.physics_rate_hz
     truth_every = 1.0 / dev.cfg.device.truth_rate_hz
@@ -262,6 +265,8 @@ async def _run(
     k = 0
     while stop is None or not stop.is_set():
         now = loop.time() - t0
+        if on_tick is not None:
+            on_tick(now)
         out = dev.advance(now)
         if out:
             write(out)
@@ -275,6 +280,17 @@ async def _run(
             delay = 0.0
         await asyncio.sleep(max(delay, 0.0))
 
+
+@dataclass(slots=True)
+class _Boot:
+    """A pending reboot of the pty shell: HELLO to send once the bootloader is done."""
+
+    until: float = -1.0
+    hello: bytes = b""
+
+
+_SENTINEL_SPEED = termios.B50
+"""Line speed the simulator leaves on its pty: a host that opens the port changes it."""
 
 _PTY_BACKLOG = 1024
 """Bytes left unread on the pseudo-terminal's slave side after which they are dropped, as
@@ -294,7 +310,12 @@ async def serve_pty(
 
     ``on_ready(path)`` gets the slave's path (open it with pyserial at any baud rate);
     ``link`` (default ``cfg.device.pty_link``) is made a symlink to it while serving.
-    ``on_truth`` receives :class:`SimTruth` at ``truth_rate_hz``."""
+    ``on_truth`` receives :class:`SimTruth` at ``truth_rate_hz``.
+
+    With ``reset_on_open`` the device reboots when a host opens the port (seen as a change
+    of the pty's line speed, which the simulator then marks again), stays silent for
+    ``boot_delay_ms`` (a real Uno's bootloader; pyserial also flushes its input on open)
+    and sends HELLO; the vehicle keeps its state."""
     dev = SimulatedArduino(cfg, world)
     master, slave = os.openpty()
     tty.setraw(slave)  # no echo, no line discipline until the bridge opens it
@@ -303,26 +324,57 @@ async def serve_pty(
     link_path = Path(link) if link is not None else cfg.device.pty_link
     loop = asyncio.get_running_loop()
     t0 = loop.time()
+    reset_on_open = cfg.device.reset_on_open
+    boot_delay = cfg.device.boot_delay_ms / 1000.0
+    booting = _Boot()
 
-    def write(data: bytes) -> None:
+    def mark_speed() -> None:
+        attrs = termios.tcgetattr(slave)
+        attrs[4] = attrs[5] = _SENTINEL_SPEED
+        termios.tcsetattr(slave, termios.TCSANOW, attrs)
+
+    def tick(now: float) -> None:
+        # A host opening the port sets its speed (pyserial always does): reset like an Uno.
+        if reset_on_open:
+            attrs = termios.tcgetattr(slave)
+            if attrs[4] != _SENTINEL_SPEED or attrs[5] != _SENTINEL_SPEED:
+                mark_speed()
+                dev.advance(now)
+                booting.hello = dev.reboot()
+                booting.until = now + boot_delay
+                log.info("pty opened by host: reboot, hello in %.0f ms", boot_delay * 1e3)
+        if booting.hello and now >= booting.until:
+            hello = booting.hello
+            booting.hello = b""
+            send(hello)
+
+    def send(data: bytes) -> None:
         waiting = int.from_bytes(fcntl.ioctl(slave, termios.FIONREAD, b"\0\0\0\0"), "little")
         if waiting > _PTY_BACKLOG:
             termios.tcflush(slave, termios.TCIFLUSH)
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(master, data)
 
+    def write(data: bytes) -> None:
+        if not booting.hello:  # silent while the bootloader runs
+            send(data)
+
     def readable() -> None:
         try:
             data = os.read(master, 4096)
-        except (BlockingIOError, InterruptedError):
-            return
         except OSError:
             return
+        now = loop.time() - t0
+        if booting.hello:
+            dev.advance(now)  # the bootloader drops what the host sends
+            return
         if data:
-            out = dev.feed(data, loop.time() - t0)
+            out = dev.feed(data, now)
             if out:
                 write(out)
 
+    if reset_on_open:
+        mark_speed()
     try:
         if link_path is not None:
             tmp = link_path.with_name(link_path.name + ".tmp")
@@ -334,7 +386,7 @@ async def serve_pty(
         log.info("pty path=%s link=%s world=%s", path, link_path, dev.world.source)
         if on_ready is not None:
             on_ready(path)
-        await _run(dev, write, t0, on_truth, stop)
+        await _run(dev, write, t0, on_truth, stop, tick)
     finally:
         loop.remove_reader(master)
         os.close(master)
