@@ -14,6 +14,7 @@
  * declared before use.
  */
 #include <avr/io.h>
+#include <avr/sleep.h>
 #include <avr/wdt.h>
 #include <util/atomic.h>
 
@@ -132,6 +133,7 @@ static void pressure_step(uint32_t now_ms);
 static void serial_step(uint32_t now_ms);
 static void send_sensors(uint32_t now_ms);
 static void send_status(uint32_t now_ms);
+static void step(uint32_t now_ms, bool tick);
 
 /* ---- interrupts ---------------------------------------------------------------------- */
 static void enc_thrust_isr(void) { enc_count[0] += enc_sign[0]; }
@@ -277,14 +279,27 @@ static void imu_read(uint32_t now_ms)
 }
 
 #if defined(PRESSURE_ANALOG)
-/* ---- pressure, analog transducer on A0: the sum of 64 conversions = ADC counts x 64 --- */
+/* ---- pressure, analog transducer on A0 ----------------------------------------------
+ * One conversion per loop tick (~1 kHz, no ADC interrupt: it would wake the CPU ~10 k
+ * times a second); 16 conversions summed and scaled by 4 give ADC counts x 64, a fresh
+ * reading every ~16 ms. */
+#define ADC_SAMPLES 16
 static uint32_t adc_sum;
 static uint8_t adc_n;
+
+static void pressure_step(uint32_t now_ms);
 
 static void pressure_init(void)
 {
     ADMUX = _BV(REFS0); /* AVcc reference, channel 0 */
     ADCSRA |= _BV(ADSC);
+    /* one full sum before HELLO (bounded: 16 conversions, ~1.7 ms), so the first frames
+     * carry a reading instead of a spurious pressure fault */
+    for (uint8_t i = 0; i < ADC_SAMPLES; i++) {
+        while (ADCSRA & _BV(ADSC)) {
+        }
+        pressure_step(0);
+    }
 }
 
 static void pressure_step(uint32_t now_ms)
@@ -292,10 +307,10 @@ static void pressure_step(uint32_t now_ms)
     (void)now_ms;
     if (ADCSRA & _BV(ADSC)) return; /* conversion running */
     adc_sum += ADC;
-    if (++adc_n == 64) {
-        pressure_reading = adc_sum;
+    if (++adc_n == ADC_SAMPLES) {
+        pressure_reading = adc_sum * (64 / ADC_SAMPLES);
         /* a reading at a rail means an open or shorted transducer */
-        pressure_ok = adc_sum >= 2UL * 64 && adc_sum <= 1021UL * 64;
+        pressure_ok = adc_sum >= 2UL * ADC_SAMPLES && adc_sum <= 1021UL * ADC_SAMPLES;
         adc_sum = 0;
         adc_n = 0;
     }
@@ -508,13 +523,12 @@ void setup(void)
     sonar_t_us = micros();
 }
 
-void loop(void)
+/* One pass of the main loop's work; tick = a new millisecond began. */
+static void step(uint32_t now_ms, bool tick)
 {
-    wdt_reset();
-    uint32_t now_ms = millis();
     serial_step(now_ms);
     sonar_step(micros(), now_ms);
-    pressure_step(now_ms);
+    if (tick) pressure_step(now_ms);
 
     if (!host_silent && (uint32_t)(now_ms - last_host_ms) > HOST_TIMEOUT_MS) {
         static const int16_t zero[3] = {0, 0, 0};
@@ -538,4 +552,26 @@ void loop(void)
         (uint32_t)(now_ms - last_status_ms) >= STATUS_PERIOD_MS)
         status_pending = 1;
     if (status_pending) send_status(now_ms);
+}
+
+void loop(void)
+{
+    static uint32_t last_tick_ms;
+    wdt_reset();
+    uint32_t now_ms = millis();
+    /* Woken by an interrupt with nothing to do (a TX byte left, an encoder edge): sleep
+     * again at once. Time-based work runs once per millisecond tick. */
+    bool tick = now_ms != last_tick_ms;
+    if (tick || Serial.available() || echo_state == 2 || sensors_pending || status_pending) {
+        last_tick_ms = now_ms;
+        step(now_ms, tick);
+    }
+
+    /* Idle until the next interrupt: timer0 (every 1.024 ms), a received byte, an echo or
+     * encoder edge, TWI or the UART's TX. The loop therefore runs at least every 1.024 ms;
+     * an interrupt landing just before the sleep costs at most that much. */
+    set_sleep_mode(SLEEP_MODE_IDLE);
+    sleep_enable();
+    sleep_cpu();
+    sleep_disable();
 }

@@ -38,6 +38,7 @@
 #include <unistd.h>
 
 #include "avr_adc.h"
+#include "avr_extint.h"
 #include "avr_ioport.h"
 #include "avr_twi.h"
 #include "avr_uart.h"
@@ -60,6 +61,7 @@
 #define R_OCR1AL 0x88
 
 static avr_t *avr;
+static uint64_t run_steps; /* avr_run calls: instructions + sleep chunks */
 static double sound_speed = 1480.0;
 
 /* ---- UART <-> pty ------------------------------------------------------------------- */
@@ -255,6 +257,14 @@ static avr_cycle_count_t pwm_poll_cb(avr_t *a, avr_cycle_count_t when, void *par
     return when + PWM_POLL_CYCLES;
 }
 
+/* The firmware idles in SLEEP_MODE_IDLE between interrupts; simavr's default sleep
+ * callback would usleep() for the skipped time. The harness keeps time itself. */
+static void no_sleep(avr_t *a, avr_cycle_count_t how_long)
+{
+    (void)a;
+    (void)how_long;
+}
+
 /* ---- time --------------------------------------------------------------------------- */
 static uint64_t wall_us(void)
 {
@@ -305,8 +315,8 @@ static void command(char *line)
             if (t) enc_set(k, strtod(t, NULL));
         }
     } else if (strcmp(tok, "time") == 0) {
-        printf("time %llu %llu\n", (unsigned long long)(avr->cycle / (FREQ / 1000000)),
-               (unsigned long long)(wall_us() - wall_start));
+        printf("time %llu %llu %llu\n", (unsigned long long)(avr->cycle / (FREQ / 1000000)),
+               (unsigned long long)(wall_us() - wall_start), (unsigned long long)run_steps);
         fflush(stdout);
     } else if (strcmp(tok, "quit") == 0) {
         exit(0);
@@ -413,6 +423,7 @@ int main(int argc, char **argv)
     avr->frequency = FREQ;
     avr->vcc = avr->avcc = avr->aref = 5000;
     avr->log = 0;
+    avr->sleep = no_sleep;
     fflush(stdout);
     dup2(saved_stdout, 1);
     close(saved_stdout);
@@ -442,7 +453,11 @@ int main(int argc, char **argv)
     enc[0].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 2);
     enc[1].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('D'), 3);
     enc[2].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('C'), 2);
-    for (int k = 0; k < 3; k++) avr_raise_irq(enc[k].irq, 0);
+    /* simavr polls a low INT0/INT1 pin every cycle while ISC selects "low level" (the
+     * reset value): with the encoder lines low that alone made the core ~5x slower. The
+     * firmware uses rising edges; turn the strict level emulation off. */
+    avr_extint_set_strict_lvl_trig(avr, 0, 0);
+    avr_extint_set_strict_lvl_trig(avr, 1, 0);
     avr_raise_irq(echo_irq, 0);
 
     char path[256];
@@ -471,6 +486,7 @@ int main(int argc, char **argv)
         avr_cycle_count_t target = avr->cycle + SLICE_CYCLES;
         while (avr->cycle < target) {
             int st = avr_run(avr);
+            run_steps++;
             if (st == cpu_Done || st == cpu_Crashed) {
                 fprintf(stderr, "harness: core stopped (state %d) at cycle %llu\n", st,
                         (unsigned long long)avr->cycle);

@@ -46,6 +46,9 @@ NO_ECHO_MM = 0xFFFF
 STANDARD_GRAVITY = 9.80665
 """m/s^2 per g, for the accelerometer scale."""
 
+ATMOSPHERE_PA = 101_325.0
+"""Standard atmosphere (Pa): the pressure pin's value until set_sensors says otherwise."""
+
 Positive = Annotated[float, Field(gt=0.0)]
 
 
@@ -198,7 +201,11 @@ class FirmwareInTheLoop:
         return fw / "build" / "harness", fw / "build" / "auv_slave.elf"
 
     def start(self) -> str:
-        """Build if needed, start the harness, return the pty path (blocks for the build)."""
+        """Build if needed, start the harness, return the pty path (blocks for the build).
+
+        The pins start level, at rest, at the surface (1 g up, no rotation, 101325 Pa, no
+        echoes, encoders still) until :meth:`set_sensors` changes them.
+        """
         if self._proc is not None:
             return self.port
         harness, elf = self.build()
@@ -226,6 +233,14 @@ class FirmwareInTheLoop:
         self._port = first
         self._reader = threading.Thread(target=self._read_loop, name="hil-reader", daemon=True)
         self._reader.start()
+        # plausible pins before the firmware boots: level and at rest at the surface
+        self.set_sensors(
+            sonar_m=(None,) * 6,
+            accel_m_s2=(0.0, 0.0, STANDARD_GRAVITY),
+            gyro_rad_s=(0.0, 0.0, 0.0),
+            pressure_pa=ATMOSPHERE_PA,
+            motor_speed_rad_s=(0.0, 0.0, 0.0),
+        )
         return first
 
     def close(self) -> None:
@@ -363,8 +378,9 @@ class FirmwareInTheLoop:
                     self._pwm, self._pwm_t_us = parsed
                     self._pwm_changes += 1
                 elif line.startswith("time "):
-                    _, sim_us, wall_us = line.split()
-                    self._clock_reply.append((int(sim_us), int(wall_us)))
+                    with contextlib.suppress(ValueError, IndexError):
+                        words = line.split()
+                        self._clock_reply.append((int(words[1]), int(words[2])))
                 self._pwm_cv.notify_all()
 
     def _stderr_text(self) -> str:
