@@ -215,7 +215,7 @@ def test_tcp_socket_url() -> None:
         with serial.serial_for_url(url, timeout=0.05) as port:
             frames = read_for(port, 0.5)
             assert isinstance(frames[0], Hello) and frames[0].reset_cause == 2
-            assert 20 <= len(sensors_of(frames)) <= 28
+            assert 15 <= len(sensors_of(frames)) <= 22  # 0.5 s minus the 100 ms boot delay
             port.write(encode(Heartbeat(seq=1)))
             port.write(encode(Motors(seq=7, ref_seq=0, pwm=(0, 0, 0))))
             frames = read_for(port, 1.1)

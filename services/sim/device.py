@@ -410,8 +410,9 @@ async def serve_tcp(
     """Serve the simulated robot on TCP (pyserial ``socket://host:port``) until cancelled.
 
     One host at a time (a new connection replaces the old); each connection reboots the
-    firmware (HELLO, reset cause external) as a real Uno resets on port open, while the
-    vehicle keeps its state. ``port`` 0 picks a free port; ``on_ready(host, port)`` gets it."""
+    firmware as a real Uno resets on port open (silence for ``boot_delay_ms``, then HELLO
+    with reset cause external), while the vehicle keeps its state. ``port`` 0 picks a free
+    port; ``on_ready(host, port)`` gets the bound address."""
     dev = SimulatedArduino(cfg, world)
     host = host if host is not None else cfg.device.tcp_host
     port = port if port is not None else cfg.device.tcp_port
@@ -424,18 +425,36 @@ async def serve_tcp(
             if not w.is_closing():
                 w.write(data)
 
+    boot_delay = cfg.device.boot_delay_ms / 1000.0
+    booting = _Boot()
+
+    def tick(now: float) -> None:
+        if booting.hello and now >= booting.until:
+            hello, booting.hello = booting.hello, b""
+            write(hello)
+
+    def send(data: bytes) -> None:
+        if not booting.hello:  # silent while the bootloader runs
+            write(data)
+
     async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         for old in current:
             old.close()
         current[:] = [writer]
-        dev.advance(loop.time() - t0)
-        writer.write(dev.reboot())
+        now = loop.time() - t0
+        dev.advance(now)
+        # pyserial drains the socket on open: HELLO after a boot delay, as on the pty.
+        booting.hello, booting.until = dev.reboot(), now + boot_delay
         log.info("tcp client=%s", writer.get_extra_info("peername"))
         try:
             while data := await reader.read(4096):
-                out = dev.feed(data, loop.time() - t0)
+                now = loop.time() - t0
+                if booting.hello:
+                    dev.advance(now)
+                    continue
+                out = dev.feed(data, now)
                 if out:
-                    write(out)
+                    send(out)
         except ConnectionError:
             pass
         finally:
@@ -451,7 +470,7 @@ async def serve_tcp(
         log.info("tcp listen=%s:%s world=%s", bound[0], bound[1], dev.world.source)
         if on_ready is not None:
             on_ready(bound[0], bound[1])
-        await _run(dev, write, t0, on_truth, stop)
+        await _run(dev, send, t0, on_truth, stop, tick)
     finally:
         for w in current:
             w.close()
