@@ -3,8 +3,9 @@
 Units: SI throughout (m, kg, s, N, Pa), angles in rad unless a key ends in ``_deg``, motor
 speeds in rad/s of the motor shaft. The plant equations that use these coefficients are in
 ``services/sim/physics.py`` and docs/simulator.md; the defaults are calibrated so that the
-vehicle reaches ~0.27 m/s at 30 rad/s of thrust and reproduces the SPEC's reference
-experiment (0.85 m pool: bottom after ~45 s of suction, surface ~50 s after expulsion starts).
+vehicle reaches 0.28 m/s at 30 rad/s of thrust (0.58 rad/s of yaw at 30 rad/s of steer)
+and reproduces the SPEC's reference experiment (0.85 m pool: bottom after ~45 s of suction,
+surface ~50 s after expulsion starts).
 """
 
 from __future__ import annotations
