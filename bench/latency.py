@@ -95,7 +95,7 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
         "AUV_ROBOT__ID": "bench",
         "AUV_BUS__LISTEN": lst,
         "AUV_BUS__CONNECT": lst,
-        "AUV_SIM__LINK": str(logdir / "ttySIM"),
+        "AUV_SIM__DEVICE__PTY_LINK": str(logdir / "ttySIM"),
         "AUV_BRIDGE__PORT": str(logdir / "ttySIM"),
         "AUV_LOGGING__LEVEL": "WARNING",
     }
@@ -108,7 +108,8 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
     lat: list[float] = []
 
     async def collect() -> dict[str, float]:
-        async with Bus(BusConfig(connect=[endpoint], open_timeout_s=15), Keys("bench"), "dashboard") as bus:
+        bus_cfg = BusConfig(connect=[endpoint], open_timeout_s=15)
+        async with Bus(bus_cfg, Keys("bench"), "dashboard") as bus:
             sub = bus.subscribe(Keys("bench").motors_out, MotorsSent, maxsize=4096)
             # Warm up: wait until traced MOTORS frames flow.
             deadline = time.monotonic() + 30
@@ -241,9 +242,8 @@ def main() -> None:
     print(f"{'':28} {'n':>6} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
     for name, s in (("stack bridge->bridge", stack), ("raw zenoh chain (4 hops)", raw)):
         print(f"{name:28} {s['n']:6.0f} {s['p50']:8.3f} {s['p99']:8.3f} {s['max']:8.3f}")
-    print(
-        f"ratio stack/raw: p50 {stack['p50'] / raw['p50']:.2f}x, p99 {stack['p99'] / raw['p99']:.2f}x"
-    )
+    r50, r99 = stack["p50"] / raw["p50"], stack["p99"] / raw["p99"]
+    print(f"ratio stack/raw: p50 {r50:.2f}x, p99 {r99:.2f}x")
     print("goal: stack p99 <= 2 ms and <= 1.5x the raw chain")
     print("CPU per service (share of one core): "
           + ", ".join(f"{n} {100 * c:.1f}%" for n, c in cpu.items()))

@@ -166,7 +166,7 @@ def stack_specs(
     """The processes of one stack, router first."""
     specs = [ProcessSpec("router", "services.router")]
     if sim:
-        sim_env = {"AUV_SIM__LINK": link}
+        sim_env = {"AUV_SIM__DEVICE__PTY_LINK": link}
         if hil:
             sim_env["AUV_SIM__HIL"] = "true"
         specs.append(ProcessSpec("sim", "services.sim", env=sim_env))

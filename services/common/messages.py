@@ -200,6 +200,10 @@ class SimTruth(Message, kw_only=True):
     contact: bool
     world: str = ""
     """Path or name of the world file."""
+    motors_rad_s: list[float] = []
+    """Shaft speeds the simulated device commands to its motors (thrust, steer, ballast)."""
+    watchdog: bool = False
+    """The simulated device's host-silence watchdog has tripped (motors forced to zero)."""
 
 
 M = TypeVar("M", bound=Message)

@@ -90,7 +90,12 @@ def main_entry(
         return 2
     setup_logging(service, args.log_level or cfg.logging.level)
     log = logging.getLogger(f"services.{service}")
-    log.info("config %s", json.dumps(cfg.model_dump(mode="json"), separators=(",", ":")))
+    # The effective configuration, once: what differs from the defaults at INFO (short
+    # enough to read in `auv up`'s merged output), all of it at DEBUG.
+    source = args.config or os.environ.get("AUV_CONFIG", "config/auv0.toml (if present)")
+    changed = cfg.model_dump(mode="json", exclude_defaults=True)
+    log.info("config source=%s non_default=%s", source, json.dumps(changed, separators=(",", ":")))
+    log.debug("config full=%s", json.dumps(cfg.model_dump(mode="json"), separators=(",", ":")))
     log.info("start pid=%d", os.getpid())
     try:
         if parser is not None and run.__code__.co_argcount >= 2:

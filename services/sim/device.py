@@ -241,6 +241,8 @@ class SimulatedArduino:
             depth_m=s.depth,
             contact=contact,
             world=self.world.source,
+            motors_rad_s=list(self.motor_cmd),
+            watchdog=self.watchdog_tripped,
         )
 
 
