@@ -1,0 +1,328 @@
+"""Headless batch simulator: the robot's whole control path against the plant, no I/O.
+
+One course is one call of :func:`run_course`. Per sensor period (20 ms by default) it runs
+exactly the code the services run, imported, not reimplemented:
+
+    plant state --SensorModel.frame--> bridge codec's ``Sensors``
+      --bridge.service.sensor_message--> bus ``SensorFrame``
+      --StateEstimator.update--> ``EstimatedState``
+      --controller (the planner service's ``plan``)--> ``PlannerCommand``
+      --actuation.arbitration.arbitrate (limits, motor model)--> PWM words
+      --SimulatedArduino.motor_cmd (the simulated device's PWM -> speed)--> plant.
+
+Between two frames the plant (services/sim/physics.py) steps at the device's physics rate
+(200 Hz by default). What is left out is only what moves bytes and time: no serial link,
+no bus, no wall clock; the command computed from a frame acts from that frame's time on
+(zero transport latency; the real stack adds ~1-2 ms, under one physics step). The run is
+as fast as the CPU allows; :attr:`RunResult.speedup` is simulated over wall-clock time.
+
+Frames and units: world frame x, y horizontal, z up, metres, origin at the water surface
+(depth = -z); yaw in rad; times in s of simulated time.
+
+Pure apart from :func:`time.perf_counter`, read only to report the speed-up.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.actuation.arbitration import SpeedRequest, arbitrate
+from services.actuation.motor_model import MotorModel, default_models, load_calibration
+from services.bridge.service import sensor_message
+from services.common.messages import STATES, EstimatedState, PlannerCommand, Prediction
+from services.config import RobotConfig
+from services.planner.config import PlannerConfig
+from services.planner.fuzzy import FuzzyController
+from services.planner.mission import Mission
+from services.planner.service import plan
+from services.sensing.estimator import StateEstimator
+from services.sim.device import SimulatedArduino
+from services.sim.physics import State, rotation
+from services.sim.sensors import SONAR_AXES, SensorModel
+from services.sim.world import World
+
+__all__ = [
+    "Controller",
+    "ControllerFactory",
+    "LazyRanges",
+    "PlannerController",
+    "RunResult",
+    "run_course",
+]
+
+SURFACE = "surface"
+"""Name of the contact recorded when the hull breaches the surface from below."""
+
+
+CLEARANCE_EXACT_M = 0.3
+"""Below this gap (m) the clearance is evaluated exactly at every frame."""
+MAX_CLOSING_M_S = 1.0
+"""Bound on how fast the hull can close on a surface (m/s; the top surge speed is ~0.3 m/s):
+farther than CLEARANCE_EXACT_M, the clearance is re-evaluated only as often as needed for
+the gap not to fall below CLEARANCE_EXACT_M unseen (frames in between repeat the value)."""
+
+
+class Controller(Protocol):
+    """What drives the robot in a batch run: the planner service's interface, one
+    estimated state in, one motor-speed command (rad/s) and one prediction out."""
+
+    name: str
+
+    def __call__(self, st: EstimatedState) -> tuple[PlannerCommand, Prediction]: ...
+
+
+ControllerFactory = Callable[[], Controller]
+"""Builds a fresh controller (its own state) for one course."""
+
+
+class PlannerController:
+    """The planner service's cycle, :func:`services.planner.service.plan`, on a fresh
+    :class:`Mission` and :class:`FuzzyController` built from ``cfg`` (as the service does)."""
+
+    def __init__(self, cfg: PlannerConfig, name: str = "planner") -> None:
+        self.name = name
+        self.mission = Mission.from_config(cfg)
+        self.fuzzy = FuzzyController.from_config(cfg.fuzzy)
+
+    def __call__(self, st: EstimatedState) -> tuple[PlannerCommand, Prediction]:
+        """One planner cycle (SPEC 4 and 5) for one estimated state."""
+        return plan(self.mission, self.fuzzy, st)
+
+
+@dataclass(slots=True)
+class RunResult:
+    """One controller's run on one course, sampled at the sensor rate.
+
+    Arrays have one entry per sensor frame: ``t`` (s), true hull-centre position ``x``,
+    ``y``, ``z`` (m, world frame, z up), ``yaw`` (rad), ``clearance`` (m, gap between the
+    hull and the nearest wall, bottom, obstacle or, once submerged, the surface; negative
+    = overlap), ``depth_est`` (m, the estimator's pressure depth), ``task`` (index into
+    STATES of the controller's most likely task), ``nominal`` (index of its effective
+    nominal task) and ``escape`` (True while the controller overrides the mission).
+    ``contacts`` lists (t, surface name) of every physics step with a hull contact; the
+    surface counts once the hull has been fully submerged (:data:`SURFACE`).
+    """
+
+    course: str
+    controller: str
+    duration_s: float
+    t: NDArray[np.float64]
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    z: NDArray[np.float64]
+    yaw: NDArray[np.float64]
+    clearance: NDArray[np.float64]
+    depth_est: NDArray[np.float64]
+    task: NDArray[np.int8]
+    nominal: NDArray[np.int8]
+    escape: NDArray[np.bool_]
+    contacts: list[tuple[float, str]] = field(default_factory=list)
+    wall_s: float = 0.0
+    """Wall-clock time of the run (s)."""
+    pool: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Pool length, width, depth (m), for drawing."""
+
+    @property
+    def speedup(self) -> float:
+        """Simulated time over wall-clock time (dimensionless)."""
+        return self.duration_s / self.wall_s if self.wall_s > 0.0 else math.inf
+
+
+def _models(cfg: RobotConfig) -> dict[str, MotorModel]:
+    path = cfg.actuation.calibration_file
+    return dict(load_calibration(path)) if path is not None else dict(default_models())
+
+
+_TASK_INDEX = {s: i for i, s in enumerate(STATES)}
+
+
+class LazyRanges:
+    """The true sonar ranges of one plant state, computed per sonar on first use.
+
+    ``SensorModel.advance_sonars`` reads only the sonars that fire before the frame time
+    (3-6 of the 6 per 20 ms frame), so the cone casts of the others are skipped. Each
+    value is the same computation as :meth:`SensorModel.true_ranges` (the sonar's axis in
+    the world, its mounting point, ``World.cone_cast`` with the model's own rays); the
+    tests check that both agree exactly.
+    """
+
+    __slots__ = ("_m", "_rot", "_s", "_vals")
+
+    def __init__(self, model: SensorModel, s: State) -> None:
+        self._m = model
+        self._s = s
+        self._rot = rotation(s.roll, s.pitch, s.yaw)
+        self._vals: list[float | None] = [None] * 6
+
+    def __len__(self) -> int:
+        return 6
+
+    def __getitem__(self, k: int) -> float:
+        v = self._vals[k]
+        if v is None:
+            v = self._vals[k] = self._compute(k)
+        return v
+
+    def _compute(self, k: int) -> float:
+        m, s = self._m, self._s
+        world = m.world
+        if world is None:
+            return math.inf
+        r0, r1, r2 = self._rot
+        bx, by, bz = SONAR_AXES[k]
+        ax = r0[0] * bx + r0[1] * by + r0[2] * bz
+        ay = r1[0] * bx + r1[1] * by + r1[2] * bz
+        az = r2[0] * bx + r2[1] * by + r2[2] * bz
+        mount = m.cfg.sonar_mount_m[k]
+        cone = m._cones[k]
+
+        def rays() -> list[tuple[float, float, float]]:
+            return [
+                (
+                    r0[0] * x + r0[1] * y + r0[2] * z,
+                    r1[0] * x + r1[1] * y + r1[2] * z,
+                    r2[0] * x + r2[1] * y + r2[2] * z,
+                )
+                for x, y, z in cone
+            ]
+
+        d, _ = world.cone_cast(
+            (s.x + mount * ax, s.y + mount * ay, s.z + mount * az),
+            (ax, ay, az),
+            rays,
+            m._half,
+            m.cfg.sonar_max_range_m,
+            m._max_inc,
+        )
+        return d
+
+
+def run_course(
+    world: World,
+    controller: Controller,
+    cfg: RobotConfig | None = None,
+    *,
+    duration_s: float = 120.0,
+    seed: int = 0,
+    stop_on_contact: bool = False,
+) -> RunResult:
+    """Run ``controller`` on ``world`` for ``duration_s`` simulated seconds and record it.
+
+    The robot starts at the world's start pose at rest, trimmed neutrally buoyant there
+    (Plant.initial_state), its pressure sensor calibrated against a surface reading
+    (p_atm, as taken in air before launch). ``cfg`` gives the sensing, actuation and
+    simulator settings (the planner's come with the controller); ``seed`` seeds the sensor
+    noise. With ``stop_on_contact`` the run ends at the frame of the first contact
+    (``duration_s`` is then the time simulated).
+    """
+    cfg = RobotConfig() if cfg is None else cfg
+    sim = cfg.sim.model_copy(update={"seed": seed})
+    dev = SimulatedArduino(sim, world)
+    plant, sm, rng = dev.plant, dev.sensor_model, dev.rng
+    state = dev.state
+    sonar = dev.sonar
+    est = StateEstimator(cfg.sensing)
+    est.calibrate_surface(plant.cfg.atmospheric_pressure_pa)
+    act, models = cfg.actuation, _models(cfg)
+    d = sim.device
+    dt_us = max(1, round(1e6 / d.physics_rate_hz))
+    dt = dt_us / 1e6
+    period_us = d.sensor_period_ms * 1000
+    steps_per_frame = max(1, round(period_us / dt_us))
+    frames = int(duration_s * 1e6 // period_us)
+    hull_r = plant.cfg.hull_radius_m
+    hull_hl = plant.cfg.hull_half_length_m
+
+    t_a = np.empty(frames)
+    x_a, y_a, z_a = np.empty(frames), np.empty(frames), np.empty(frames)
+    yaw_a, clr_a, dep_a = np.empty(frames), np.empty(frames), np.empty(frames)
+    task_a = np.zeros(frames, dtype=np.int8)
+    nom_a = np.zeros(frames, dtype=np.int8)
+    esc_a = np.zeros(frames, dtype=bool)
+    contacts: list[tuple[float, str]] = []
+
+    def top(s_z: float, pitch: float) -> float:
+        """Height of the hull's highest point (m, world z): the end sphere raised by the
+        pitch (body x has world z component -sin(pitch))."""
+        return s_z + hull_r + abs(math.sin(pitch)) * hull_hl
+
+    skip, last_gap, period_s = 0, math.inf, period_us / 1e6
+    submerged = top(state.z, state.pitch) < 0.0
+    cmd = (0.0, 0.0, 0.0)
+    seq = 0
+    n = 0
+    wall0 = time.perf_counter()
+    for n in range(frames):
+        # physics up to this frame's time under the command in force
+        for _ in range(steps_per_frame):
+            state = plant.step(state, cmd, dt)
+            if state.contact:
+                contacts.extend((state.t, c) for c in state.contact)
+            h = top(state.z, state.pitch)
+            if h < 0.0:
+                submerged = True
+            elif submerged:
+                contacts.append((state.t, SURFACE))
+        t = (n + 1) * period_us / 1e6
+        sonar = sm.advance_sonars(sonar, t, LazyRanges(sm, state), rng)  # type: ignore[arg-type]
+        frame = sm.frame(state, sonar, seq, t, dev.flags, rng)
+        seq = (seq + 1) & 0xFFFF
+        st = est.update(sensor_message(frame, 0))
+        pcmd, pred = controller(st)
+        res = arbitrate(
+            act,
+            models,
+            now_s=t,
+            mode=pcmd.mode,
+            planner=SpeedRequest(pcmd.thrust, pcmd.steer, pcmd.ballast, t),
+            sensing_s=t,
+            depth_m=st.depth_m,
+        )
+        dev.pwm = res.pwm
+        cmd = dev.motor_cmd
+        if skip > 0:
+            skip -= 1
+            gap = last_gap
+        else:
+            gap, _ = plant.hull_clearance(state)
+            if submerged:
+                gap = min(gap, -top(state.z, state.pitch))
+            last_gap = gap
+            # nothing closes in faster than max_closing_m_s: far from everything the next
+            # exact evaluation can wait; near anything it runs every frame
+            skip = max(0, int((gap - CLEARANCE_EXACT_M) / (MAX_CLOSING_M_S * period_s)))
+        t_a[n], x_a[n], y_a[n], z_a[n], yaw_a[n] = t, state.x, state.y, state.z, state.yaw
+        clr_a[n], dep_a[n] = gap, st.depth_m
+        task_a[n] = _TASK_INDEX[pred.most]
+        nom_a[n] = _TASK_INDEX[pred.nominal]
+        esc_a[n] = bool(pred.escape)
+        if stop_on_contact and contacts:
+            break
+    wall = time.perf_counter() - wall0
+    m = n + 1 if frames else 0
+    p = world.spec.pool
+    return RunResult(
+        course=world.source,
+        controller=controller.name,
+        duration_s=duration_s if not stop_on_contact else m * period_us / 1e6,
+        t=t_a[:m],
+        x=x_a[:m],
+        y=y_a[:m],
+        z=z_a[:m],
+        yaw=yaw_a[:m],
+        clearance=clr_a[:m],
+        depth_est=dep_a[:m],
+        task=task_a[:m],
+        nominal=nom_a[:m],
+        escape=esc_a[:m],
+        contacts=contacts,
+        wall_s=wall,
+        pool=(p.length, p.width, p.depth),
+    )
