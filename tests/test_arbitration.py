@@ -73,6 +73,10 @@ STOP = ActuationConfig(on_teleop_lapse="stop")
             "planner stale 312 ms",
         ),
         (CFG, {"planner": None}, "failsafe", (0, 0, 0), "planner: none yet"),
+        # A fresh command from a planner whose liveliness vanished is not acted on.
+        (CFG, {"down": {"planner"}}, "failsafe", (0, 0, 0), "planner down"),
+        (CFG, {"down": {"sensing"}}, "failsafe", (0, 0, 0), "sensing down"),
+        (CFG, {"down": {"planner"}, "teleop": TELE}, "teleop", (-3, 4, -1), ""),
         (CFG, {"sensing_s": NOW - 0.3}, "failsafe", (0, 0, 0), "sensing stale 300 ms"),
         (CFG, {"sensing_s": None}, "failsafe", (0, 0, 0), "sensing: none yet"),
         (

@@ -22,7 +22,7 @@ model. A non-finite requested speed is replaced by 0.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 
 from services.actuation.config import ActuationConfig
@@ -230,11 +230,14 @@ def arbitrate(
     planner: SpeedRequest | None = None,
     sensing_s: float | None = None,
     depth_m: float | None = None,
+    down: Collection[str] = (),
 ) -> Arbitration:
     """Decide the motor command at ``now_s`` (host monotonic s); see the module doc.
 
     ``planner``: the latest planner command with the time it arrived; ``sensing_s``:
-    when the latest estimated state arrived; ``depth_m``: its depth (m, positive down).
+    when the latest estimated state arrived; ``depth_m``: its depth (m, positive down);
+    ``down``: services known to be gone ("sensing", "planner": their liveliness token
+    vanished), which fails autonomy at once instead of after the staleness timeout.
     ``models``: motor models keyed by motor name.
     """
     source: Source
@@ -258,6 +261,7 @@ def arbitrate(
         source = "auto"
         reasons.append("manual: no teleop")
     else:
+        reasons.extend(f"{name} down" for name in ("sensing", "planner") if name in down)
         if sensing_s is None:
             reasons.append("sensing: none yet")
         elif not sensing_fresh:

@@ -1,9 +1,11 @@
 """The actuation service: arbitration, limits and the motor model between the planner
 (and the operator) and the bridge.
 
-It wakes on every planner command, teleop message and e-stop request, and at least every
-``TICK_S`` otherwise, so staleness is noticed on time even when nothing arrives (a dead
-planner means neutral within ``planner_stale_s`` + ``TICK_S``). Every decision is made by
+It wakes on every planner command, teleop message and e-stop request, on every change of
+the upstream services' liveliness (a killed planner's token vanishes within milliseconds:
+neutral at once), and at least every ``TICK_S`` otherwise, so staleness is noticed on time
+even when nothing arrives (a hung planner means neutral within ``planner_stale_s`` +
+``TICK_S``). Every decision is made by
 :func:`~services.actuation.arbitration.arbitrate` (pure); what it returns is exactly what
 is published on ``actuation/command``, the only stream the bridge turns into MOTORS frames.
 The latched e-stop state is re-published every ``estop_republish_s``.
@@ -57,6 +59,15 @@ class Actuator:
         self.state_s: float | None = None
         self.last_source = ""
         self.last_reason = ""
+        self.down: set[str] = set()
+        """Upstream services whose liveliness token vanished (kill -9 is seen in ~ms)."""
+
+    def on_health(self, service: str, alive: bool) -> None:
+        if service in ("sensing", "planner"):
+            if alive:
+                self.down.discard(service)
+            else:
+                self.down.add(service)
 
     def on_planner(self, msg: PlannerCommand, now: float) -> None:
         self.planner_msg = msg
@@ -79,6 +90,7 @@ class Actuator:
             planner=self.planner,
             sensing_s=self.state_s,
             depth_m=st.depth_m if st is not None else None,
+            down=self.down,
         )
         ref = self.planner_msg if res.source == "auto" and self.planner_msg else st
         msg = res.to_message(ref.seq, ref.t_ms, ref.rx_ns) if ref is not None else res.to_message()
@@ -105,6 +117,14 @@ async def run(cfg: RobotConfig) -> None:
         out = bus.publisher(keys.actuation_command, CONTROL)
         estop_out = bus.publisher(keys.estop, CONTROL)
         wake = asyncio.Event()
+
+        def on_health(service: str, alive: bool) -> None:
+            act.on_health(service, alive)
+            if not alive:
+                log.warning("upstream_down service=%s", service)
+            wake.set()
+
+        bus.watch_health(on_health)
 
         def publish_estop() -> None:
             estop_out.put(act.estop.to_message())

@@ -1,0 +1,204 @@
+"""The whole simulated stack as real processes: `auv up --sim` on a free loopback port.
+
+One stack serves the tests of this module in order: faults are injected by killing its
+children (the launcher restarts them), and the last test stops the launcher with SIGINT
+and checks that nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from services.common.bus import Bus, BusConfig
+from services.common.keys import Keys
+from services.common.messages import (
+    ActuationCommand,
+    BridgeStatus,
+    SensorFrame,
+    SimTruth,
+)
+from tests.conftest import Procs, free_port, wait_port
+
+pytestmark = pytest.mark.slow
+
+ROBOT = "stk"
+
+
+@dataclass
+class Stack:
+    launcher: subprocess.Popen[bytes]
+    endpoint: str
+    procs: Procs
+    keys: Keys
+
+    def children(self) -> dict[str, int]:
+        """Live children of the launcher by service name (from /proc)."""
+        out: dict[str, int] = {}
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit():
+                continue
+            try:
+                stat = (d / "stat").read_text()
+                ppid = int(stat.rsplit(")", 1)[1].split()[1])
+                if ppid != self.launcher.pid:
+                    continue
+                argv = (d / "cmdline").read_bytes().split(b"\0")
+            except (OSError, ValueError, IndexError):
+                continue
+            if b"-m" in argv:
+                module = argv[argv.index(b"-m") + 1].decode()
+                out[module.removeprefix("services.")] = int(d.name)
+        return out
+
+    def kill(self, name: str) -> float:
+        pid = self.children()[name]
+        os.kill(pid, signal.SIGKILL)
+        return time.monotonic()
+
+    def bus(self) -> Bus:
+        return Bus(BusConfig(connect=[self.endpoint], open_timeout_s=10), self.keys, "dashboard")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    procs = Procs(tmp_path_factory.mktemp("stack"))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": ROBOT}
+    launcher = procs.start(
+        "launcher",
+        [sys.executable, "-m", "services.cli", "up", "--sim", "--no-dashboard",
+         "--zenoh", endpoint],
+        env,
+    )
+    try:
+        wait_port(port, 20)
+        yield Stack(launcher, endpoint, procs, Keys(ROBOT))
+    finally:
+        procs.close()
+
+
+async def _wait_health(bus: Bus, names: set[str], timeout: float) -> None:
+    alive: set[str] = set()
+    bus.watch_health(lambda n, up: alive.add(n) if up else alive.discard(n))
+    deadline = time.monotonic() + timeout
+    while not names <= alive:
+        assert time.monotonic() < deadline, f"not alive after {timeout} s: {names - alive}"
+        await asyncio.sleep(0.05)
+
+
+async def _until(sub_get, pred, timeout: float):  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        assert left > 0, "condition not met in time"
+        msg = await asyncio.wait_for(sub_get(), left)
+        if pred(msg):
+            return msg
+
+
+def test_stack_comes_up_and_drives(stack: Stack) -> None:
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            await _wait_health(bus, {"sim", "bridge", "sensing", "planner", "actuation"}, 30)
+            act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=256)
+            truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=256)
+            status = bus.subscribe(k.bridge_status, BridgeStatus, latest=True)
+            await _until(act.get, lambda m: m.source == "auto" and any(m.pwm), 20)
+            t0 = await truth.get()
+            await asyncio.sleep(3.0)
+            while (t := truth.poll()) is not None:
+                t1 = t
+            moved = sum((a - b) ** 2 for a, b in zip(t1.position_m, t0.position_m,
+                                                     strict=True)) ** 0.5
+            assert moved > 0.05, f"the robot did not move: {t0.position_m} -> {t1.position_m}"
+            st = await asyncio.wait_for(status.get(), 3)
+            assert st.connected and st.firmware.startswith("auv-sim")
+            assert st.frames_rx > 100
+
+    asyncio.run(main())
+
+
+def test_planner_killed_gives_neutral_then_restarts(stack: Stack) -> None:
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
+            await _until(act.get, lambda m: m.source == "auto", 10)
+            killed = stack.kill("planner")
+            m = await _until(act.get, lambda m: m.source == "failsafe", 2)
+            dt = time.monotonic() - killed
+            print(f"planner kill -> neutral {dt * 1000:.0f} ms")
+            assert m.pwm == [0, 0, 0] and "planner" in m.reason
+            assert dt < 0.3, f"neutral {dt * 1000:.0f} ms after kill -9 of the planner"
+            # The launcher restarts the planner and autonomy resumes.
+            await _until(act.get, lambda m: m.source == "auto", 15)
+
+    asyncio.run(main())
+
+
+def test_bridge_killed_device_watchdog_stops_motors(stack: Stack) -> None:
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=1024)
+            act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
+            await _until(act.get, lambda m: m.source == "auto" and m.pwm[0] != 0, 15)
+            await _until(truth.get, lambda t: any(t.motors_rad_s) and not t.watchdog, 5)
+            killed = stack.kill("bridge")
+            t = await _until(truth.get, lambda t: t.watchdog, 2)
+            dt = time.monotonic() - killed
+            print(f"bridge kill -> device watchdog stop {dt * 1000:.0f} ms")
+            assert t.motors_rad_s == [0.0, 0.0, 0.0]
+            assert dt < 0.5, f"device stopped its motors {dt * 1000:.0f} ms after the bridge died"
+            # The bridge comes back, the device resumes on fresh MOTORS frames.
+            await _until(truth.get, lambda t: not t.watchdog and any(t.motors_rad_s), 20)
+
+    asyncio.run(main())
+
+
+def test_serial_link_lost_and_reopened(stack: Stack) -> None:
+    """The simulated robot dies (its pty vanishes, as a USB unplug); it comes back on the same
+    link path, and the bridge reconnects by itself."""
+
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            status = bus.subscribe(k.bridge_status, BridgeStatus, maxsize=256)
+            sensors = bus.subscribe(k.sensors, SensorFrame, latest=True)
+            st0 = await _until(status.get, lambda s: s.connected, 15)
+            stack.kill("sim")
+            await _until(status.get, lambda s: not s.connected, 5)
+            st1 = await _until(status.get, lambda s: s.connected, 20)
+            assert st1.reconnects > st0.reconnects
+            while sensors.poll() is not None:
+                pass
+            f = await asyncio.wait_for(sensors.get(), 3)
+            assert f.t_ms < 60_000  # a fresh device boot: its clock restarted
+
+    asyncio.run(main())
+
+
+def test_ctrl_c_stops_everything(stack: Stack) -> None:
+    kids = stack.children()
+    assert {"router", "sim", "bridge", "sensing", "planner", "actuation"} <= set(kids)
+    stack.launcher.send_signal(signal.SIGINT)
+    rc = stack.launcher.wait(15)
+    assert rc == 0
+    time.sleep(0.2)
+    for name, pid in kids.items():
+        assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text(
+        ).rsplit(")", 1)[1].split()[0], f"{name} (pid {pid}) still running after Ctrl-C"
+    log = stack.procs.log("launcher")
+    assert "stack up:" in log and stack.endpoint in log
