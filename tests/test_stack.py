@@ -13,9 +13,10 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -32,6 +33,7 @@ from tests.conftest import Procs, free_port, wait_port
 pytestmark = pytest.mark.slow
 
 ROBOT = "stk"
+M = TypeVar("M")
 
 
 @dataclass
@@ -77,8 +79,16 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     env = {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": ROBOT}
     launcher = procs.start(
         "launcher",
-        [sys.executable, "-m", "services.cli", "up", "--sim", "--no-dashboard",
-         "--zenoh", endpoint],
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "up",
+            "--sim",
+            "--no-dashboard",
+            "--zenoh",
+            endpoint,
+        ],
         env,
     )
     try:
@@ -88,17 +98,19 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         procs.close()
 
 
-async def _wait_health(bus: Bus, names: set[str], timeout: float) -> None:
+async def _wait_health(bus: Bus, names: set[str], within_s: float) -> None:
     alive: set[str] = set()
     bus.watch_health(lambda n, up: alive.add(n) if up else alive.discard(n))
-    deadline = time.monotonic() + timeout
+    deadline = time.monotonic() + within_s
     while not names <= alive:
-        assert time.monotonic() < deadline, f"not alive after {timeout} s: {names - alive}"
+        assert time.monotonic() < deadline, f"not alive after {within_s} s: {names - alive}"
         await asyncio.sleep(0.05)
 
 
-async def _until(sub_get, pred, timeout: float):  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout
+async def _until(
+    sub_get: Callable[[], Awaitable[M]], pred: Callable[[M], bool], within_s: float
+) -> M:
+    deadline = time.monotonic() + within_s
     while True:
         left = deadline - time.monotonic()
         assert left > 0, "condition not met in time"
@@ -120,8 +132,9 @@ def test_stack_comes_up_and_drives(stack: Stack) -> None:
             await asyncio.sleep(3.0)
             while (t := truth.poll()) is not None:
                 t1 = t
-            moved = sum((a - b) ** 2 for a, b in zip(t1.position_m, t0.position_m,
-                                                     strict=True)) ** 0.5
+            moved = (
+                sum((a - b) ** 2 for a, b in zip(t1.position_m, t0.position_m, strict=True)) ** 0.5
+            )
             assert moved > 0.05, f"the robot did not move: {t0.position_m} -> {t1.position_m}"
             st = await asyncio.wait_for(status.get(), 3)
             assert st.connected and st.firmware.startswith("auv-sim")
@@ -198,7 +211,9 @@ def test_ctrl_c_stops_everything(stack: Stack) -> None:
     assert rc == 0
     time.sleep(0.2)
     for name, pid in kids.items():
-        assert not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text(
-        ).rsplit(")", 1)[1].split()[0], f"{name} (pid {pid}) still running after Ctrl-C"
+        assert (
+            not Path(f"/proc/{pid}").exists()
+            or "Z" in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        ), f"{name} (pid {pid}) still running after Ctrl-C"
     log = stack.procs.log("launcher")
     assert "stack up:" in log and stack.endpoint in log
