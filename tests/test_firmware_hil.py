@@ -358,3 +358,62 @@ def test_simulated_speed(realtime: bool) -> None:
         else:
             assert factor > 1.5
     assert not hil.running
+
+
+# ------------------------------------------------------------------ HELLO while the host is silent
+
+
+def hello_after_open(port: str, timeout: float) -> tuple[float, proto.Hello]:
+    """Open ``port`` (pyserial flushes what was waiting) and time the first HELLO."""
+    link = Link(port)
+    try:
+        t_open = time.monotonic()
+        t, f = link.wait_for(lambda f: isinstance(f, proto.Hello), timeout)
+        assert isinstance(f, proto.Hello)
+        return t - t_open, f
+    finally:
+        link.close()
+
+
+def test_late_open_without_reset_gets_a_repeated_hello() -> None:
+    """The AVR boots at once (no reset on open); a host opening 2.3 s later missed the boot
+    HELLO, and gets a repeat within the 1 s period (+ margin)."""
+    require_simulator()
+    with FirmwareInTheLoop(HilSettings(wait_for_open=False)) as hil:
+        port = hil.start()
+        time.sleep(2.3)
+        waits = []
+        for pause in (0.0, 0.0, 0.45):  # opened late, then reopened at once and after 0.45 s
+            time.sleep(pause)
+            wait, hello = hello_after_open(port, 2.0)
+            waits.append(wait)
+            assert hello.name == "auv-slave" and hello.reset_cause == 1  # still the power-on
+        print(f"\nHELLO after a late open / reopens: {[round(w * 1e3) for w in waits]} ms")
+        assert max(waits) < 1.2
+
+
+def test_reopen_after_session_gets_hello(rig: tuple[FirmwareInTheLoop, Link]) -> None:
+    """A host that talked, closed the port and reopened it (no reset) hears HELLO again."""
+    hil, link = rig
+    link.motors((40, 0, 0))
+    link.collect(0.3, keepalive=True)
+    link.close()
+    wait, _ = hello_after_open(hil.port, 2.0)
+    print(f"\nHELLO {wait * 1e3:.0f} ms after reopening (300 ms silence + repeat)")
+    assert wait < 1.2
+
+
+def test_no_hello_repeat_while_the_host_talks(rig: tuple[FirmwareInTheLoop, Link]) -> None:
+    """Heartbeats alone keep the trip latched (motors at zero) but stop the HELLO repeats:
+    a host that sends anything has had its HELLO."""
+    _, link = rig
+    frames = [f for _, f in link.collect(2.5, keepalive=True)]
+    assert not [f for f in frames if isinstance(f, proto.Hello)]
+    assert sum(isinstance(f, proto.Sensors) for f in frames) >= 110
+    # silent for 2.5 s: HELLO at the trip (300 ms) and then every second
+    t0 = time.monotonic()
+    hellos = [t - t0 for t, f in link.collect(2.5) if isinstance(f, proto.Hello)]
+    print(f"\nHELLO repeats while silent at {[round(t * 1e3) for t in hellos]} ms")
+    assert len(hellos) in (2, 3) and 0.25 < hellos[0] < 0.45
+    gaps = [b - a for a, b in itertools.pairwise(hellos)]
+    assert all(0.95 < g < 1.06 for g in gaps), gaps

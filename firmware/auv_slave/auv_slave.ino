@@ -41,6 +41,9 @@
 #ifndef STATUS_PERIOD_MS
 #define STATUS_PERIOD_MS 1000
 #endif
+#ifndef HELLO_REPEAT_MS
+#define HELLO_REPEAT_MS 1000 /* HELLO again this often while the host is silent */
+#endif
 #ifndef SERIAL_BAUD
 #define SERIAL_BAUD 115200
 #endif
@@ -119,6 +122,9 @@ static uint16_t last_status_flags;
 static uint8_t status_pending;
 static uint8_t reset_cause;
 
+static uint32_t last_hello_ms;
+static uint8_t hello_pending;
+
 /* ---- declarations (no automatic prototypes: this is compiled as plain C++) ---------- */
 static void enc_thrust_isr(void);
 static void enc_steer_isr(void);
@@ -133,6 +139,7 @@ static void pressure_step(uint32_t now_ms);
 static void serial_step(uint32_t now_ms);
 static void send_sensors(uint32_t now_ms);
 static void send_status(uint32_t now_ms);
+static void send_hello(uint32_t now_ms);
 static void step(uint32_t now_ms, bool tick);
 
 /* ---- interrupts ---------------------------------------------------------------------- */
@@ -464,6 +471,27 @@ static void send_status(uint32_t now_ms)
     }
 }
 
+/* HELLO: at boot, and every HELLO_REPEAT_MS while the host is silent (docs/protocol.md):
+ * a host that opens the port late, without a reset, flushes the boot HELLO and then waits
+ * for one before it sends anything. Written only when the TX buffer has room for it. */
+static void send_hello(uint32_t now_ms)
+{
+    proto_frame_t f;
+    memset(&f, 0, sizeof(f));
+    f.type = PROTO_HELLO;
+    memcpy(f.u.hello.name, FW_NAME, sizeof(FW_NAME) - 1);
+    f.u.hello.major = FW_MAJOR;
+    f.u.hello.minor = FW_MINOR;
+    f.u.hello.patch = FW_PATCH;
+    f.u.hello.reset_cause = reset_cause;
+    f.u.hello.sensor_period_ms = SENSOR_PERIOD_MS;
+    f.u.hello.watchdog_ms = HOST_TIMEOUT_MS;
+    if (send_frame(&f)) {
+        hello_pending = 0;
+        last_hello_ms = now_ms;
+    }
+}
+
 void setup(void)
 {
     reset_cause = mcusr_at_boot & 0x0F;
@@ -503,19 +531,10 @@ void setup(void)
 
     wdt_enable(WDTO_500MS);
 
-    proto_frame_t f;
-    memset(&f, 0, sizeof(f));
-    f.type = PROTO_HELLO;
-    memcpy(f.u.hello.name, FW_NAME, sizeof(FW_NAME) - 1);
-    f.u.hello.major = FW_MAJOR;
-    f.u.hello.minor = FW_MINOR;
-    f.u.hello.patch = FW_PATCH;
-    f.u.hello.reset_cause = reset_cause;
-    f.u.hello.sensor_period_ms = SENSOR_PERIOD_MS;
-    f.u.hello.watchdog_ms = HOST_TIMEOUT_MS;
-    send_frame(&f); /* the TX buffer is empty: this fits */
-
     uint32_t now = millis();
+    hello_pending = 1;
+    send_hello(now); /* the TX buffer is empty: this fits */
+
     last_host_ms = now;
     next_sensors_ms = now + SENSOR_PERIOD_MS;
     last_status_ms = now;
@@ -534,7 +553,10 @@ static void step(uint32_t now_ms, bool tick)
         static const int16_t zero[3] = {0, 0, 0};
         motors_apply(zero);
         host_silent = 1; /* the flag change sends STATUS below, at once */
+        hello_pending = 1; /* and a HELLO: the host may be gone and come back late */
     }
+    if (host_silent && (uint32_t)(now_ms - last_hello_ms) >= HELLO_REPEAT_MS) hello_pending = 1;
+    if (hello_pending) send_hello(now_ms);
 
     if ((int32_t)(now_ms - next_sensors_ms) >= 0) {
         if (sensors_pending) loop_overruns++; /* the previous frame never left */
@@ -562,7 +584,8 @@ void loop(void)
     /* Woken by an interrupt with nothing to do (a TX byte left, an encoder edge): sleep
      * again at once. Time-based work runs once per millisecond tick. */
     bool tick = now_ms != last_tick_ms;
-    if (tick || Serial.available() || echo_state == 2 || sensors_pending || status_pending) {
+    if (tick || Serial.available() || echo_state == 2 || sensors_pending || status_pending ||
+        hello_pending) {
         last_tick_ms = now_ms;
         step(now_ms, tick);
     }
