@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import shutil
 import socket
 import sys
@@ -15,11 +14,9 @@ from pathlib import Path
 from services.common.settings import ConfigError
 
 
-def _lan_address() -> str:
-    """Best guess of the address a browser on the robot's WiFi reaches (no traffic sent)."""
-    with contextlib.suppress(OSError), socket.socket(socket.AF_INET, socket.SOCK_DGRAM):
-        return str(socket.gethostbyname(socket.gethostname()))
-    return "127.0.0.1"
+def _browser_host(bind: str) -> str:
+    """The name a browser on the robot's WiFi can use for a server bound to ``bind``."""
+    return socket.gethostname() if bind in ("0.0.0.0", "::") else bind
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -61,7 +58,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         except ImportError:  # the dashboard is an optional part of the tree
             dashboard, token, created = False, "", False
         if dashboard:
-            host = _lan_address() if cfg.dashboard.host == "0.0.0.0" else cfg.dashboard.host
+            host = _browser_host(cfg.dashboard.host)
             lines.append(
                 f"dashboard http://{host}:{dash_port}/  (3D view: http://{host}:{viser_port}/)"
             )
