@@ -38,12 +38,14 @@ class Constant:
         self.name = "constant"
         self.speeds = (thrust, steer, ballast)
 
-    def __call__(self, s: EstimatedState) -> tuple[PlannerCommand, Prediction]:
-        tr = {"seq": s.seq, "t_ms": s.t_ms}
+    def __call__(self, st: EstimatedState) -> tuple[PlannerCommand, Prediction]:
         th, sr, b = self.speeds
-        cmd = PlannerCommand(**tr, thrust=th, steer=sr, ballast=b)
+        cmd = PlannerCommand(seq=st.seq, t_ms=st.t_ms, thrust=th, steer=sr, ballast=b)
         q = [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        return cmd, Prediction(**tr, q=q, most="F", second="S", nominal="F", mode="auto")
+        pred = Prediction(
+            seq=st.seq, t_ms=st.t_ms, q=q, most="F", second="S", nominal="F", mode="auto"
+        )
+        return cmd, pred
 
 
 def pool(length: float, width: float, depth: float, start: Any, **obstacles: Any) -> World:
