@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--viser-port", type=int, default=None)
     up.add_argument("--no-dashboard", action="store_true")
     up.set_defaults(func=cmd_up)
+    from services.sim.evaluate import add_eval_parser
+
+    add_eval_parser(sub)
     return parser
 
 

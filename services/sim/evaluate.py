@@ -337,14 +337,14 @@ def table(summaries: Sequence[Summary]) -> Any:
         "controller",
         "success",
         "contact",
-        "min clr p0/p10/p50 (m)",
-        "path (m)",
-        "stuck (s)",
+        "clearance m p0/p10/p50",
+        "path m",
+        "stuck s",
         "manoeuvres",
         "failures",
-        "speed-up",
+        "x real time",
     ):
-        t.add_column(col)
+        t.add_column(col, overflow="fold")
     for s in summaries:
         q = s.clearance_quantiles_m
         t.add_row(
@@ -490,6 +490,49 @@ def _draw_world(ax: Any, w: World) -> None:
     ax.set_ylim(-p.width / 2 - 0.3, p.width / 2 + 0.3)
 
 
+# ------------------------------------------------------------------------- tuning
+TUNE_BASE: dict[str, Any] = {"chain": {"lam": {"D": 0.01, "U": 0.01}}}
+"""Settings every tuning candidate shares (the planner section of config/tuned.toml's
+first version: the pool's bottom and surface must not drive the chain)."""
+
+TUNE_GRID: dict[str, tuple[float, ...]] = {
+    "chain.T": (1.0, 0.5),
+    "chain.lam_horizontal": (1.0, 0.7),
+    "mission.escape_front_m": (2.0, 2.5),
+}
+"""The small search space of ``auv eval --tune`` (every combination is tried);
+``chain.lam_horizontal`` sets lambda of F, B, L, R (1/m)."""
+
+
+def tune_candidates() -> list[tuple[str, dict[str, Any]]]:
+    """Every combination of :data:`TUNE_GRID` on top of :data:`TUNE_BASE`, as (label,
+    planner-section dict)."""
+    import itertools
+
+    keys = list(TUNE_GRID)
+    out = []
+    for values in itertools.product(*(TUNE_GRID[k] for k in keys)):
+        d: dict[str, Any] = json.loads(json.dumps(TUNE_BASE))
+        for k, v in zip(keys, values, strict=True):
+            sec, key = k.split(".")
+            if key == "lam_horizontal":
+                d.setdefault(sec, {}).setdefault("lam", {}).update(dict.fromkeys("FBLR", v))
+            else:
+                d.setdefault(sec, {})[key] = v
+        label = " ".join(f"{k.split('.')[1]}={v:g}" for k, v in zip(keys, values, strict=True))
+        out.append((label, d))
+    return out
+
+
+def rank(summaries: Sequence[Summary]) -> list[Summary]:
+    """Best first: most successes, then the larger 10th-percentile clearance, then the
+    longer mean path."""
+    return sorted(
+        summaries,
+        key=lambda s: (-s.successes, -s.clearance_quantiles_m[1], -s.mean_path_m),
+    )
+
+
 # ---------------------------------------------------------------------------- CLI
 def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``auv eval`` on the ``auv`` command's subparsers."""
@@ -508,6 +551,11 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     ev.add_argument("--config", type=Path, default=None, help="robot configuration TOML")
     ev.add_argument("--out", type=Path, default=None, help="report folder")
+    ev.add_argument(
+        "--tune",
+        action="store_true",
+        help="search TUNE_GRID for the planner on these courses and print the best settings",
+    )
     ev.set_defaults(func=cmd_eval)
     return ev
 
@@ -523,8 +571,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"auv eval: configuration error:\n{exc}", file=sys.stderr)
         return 2
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    bad = [n for n in names if n not in CONTROLLERS]
+    names: list[str | tuple[str, PlannerConfig]]
+    cands = tune_candidates() if args.tune else []
+    if args.tune:
+        names = [(lab, PlannerConfig.model_validate(d)) for lab, d in cands]
+    else:
+        names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    bad = [n for n in names if isinstance(n, str) and n not in CONTROLLERS]
     if bad:
         print(
             f"auv eval: unknown controller(s) {bad}; known: {sorted(CONTROLLERS)}", file=sys.stderr
@@ -546,7 +599,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t0
     sums = summarize(metrics)
-    console.print(table(sums))
+    if args.tune:
+        sums = rank(sums)
+        best = dict(cands)[sums[0].controller]
+        console.print(table(sums))
+        import tomli_w
+
+        console.print("best settings (config/tuned.toml):")
+        console.print(tomli_w.dumps({"planner": best}), markup=False)
+    else:
+        console.print(table(sums))
     sim_s = sum(m.duration_s for m in metrics)
     console.print(
         f"{len(metrics)} runs, {sim_s:.0f} s simulated in {wall:.1f} s wall "
