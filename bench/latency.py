@@ -46,6 +46,19 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def wait_port(endpoint: str, timeout: float = 20.0) -> None:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection((host, int(port)), 0.2).close()
+            return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+
+
 def cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
@@ -100,7 +113,7 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
         "AUV_LOGGING__LEVEL": "WARNING",
     }
     procs = [start("router", "services.router", env, logdir)]
-    time.sleep(0.5)
+    wait_port(endpoint)
     pids: dict[str, subprocess.Popen[bytes]] = {}
     for name in SERVICES:
         pids[name] = start(name, f"services.{name}", env, logdir)
@@ -165,7 +178,7 @@ def bench_raw(seconds: float, logdir: Path) -> dict[str, float]:
         "AUV_LOGGING__LEVEL": "WARNING",
     }
     router = start("raw-router", "services.router", env, logdir)
-    time.sleep(0.5)
+    wait_port(endpoint)
     relays = []
     for i in range(3):
         relays.append(
