@@ -75,6 +75,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """Measure each motor's PWM-to-speed curve and write the calibration (SPEC 3)."""
+    from services.actuation.calibrate import run_cli
+
+    return run_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="auv", description=__doc__)
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -90,6 +97,19 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--viser-port", type=int, default=None)
     up.add_argument("--no-dashboard", action="store_true")
     up.set_defaults(func=cmd_up)
+
+    cal = sub.add_parser("calibrate", help="calibrate the motors (PWM sweep, cubic fit)")
+    cal.add_argument("--config", type=Path, default=None, help="robot configuration TOML")
+    cal.add_argument("--port", default=None, help="serial port or URL (default: bridge.port)")
+    cal.add_argument("--sim", action="store_true", help="against the simulated robot")
+    cal.add_argument("--levels", type=int, default=None, help="PWM levels per direction")
+    cal.add_argument("--settle", type=float, default=None, help="hold before measuring, s")
+    cal.add_argument("--measure", type=float, default=None, help="measuring window, s")
+    cal.add_argument("--motor", choices=["thrust", "steer", "ballast", "all"], default="all")
+    cal.add_argument("--method", choices=["magnitude", "signed"], default="magnitude")
+    cal.add_argument("--out", type=Path, default=None, help="calibration file to write")
+    cal.add_argument("--dry-run", action="store_true", help="print the plan, move nothing")
+    cal.set_defaults(func=cmd_calibrate)
     from services.sim.evaluate import add_eval_parser
 
     add_eval_parser(sub)
