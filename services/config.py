@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from dashboard.config import DashboardConfig
 from services.actuation.config import ActuationConfig
@@ -85,6 +85,21 @@ def env_overrides(env: Mapping[str, str]) -> dict[str, Any]:
     return out
 
 
+def _canonical(over: Mapping[str, Any], model: type[BaseModel]) -> dict[str, Any]:
+    """Map the lower-cased names of environment overrides onto the model's field names
+    (``AUV_PLANNER__CHAIN__T`` sets ``planner.chain.T``); unknown names are kept as they
+    are so validation names them."""
+    fields = {name.lower(): (name, f) for name, f in model.model_fields.items()}
+    out: dict[str, Any] = {}
+    for key, value in over.items():
+        name, info = fields.get(key.lower(), (key, None))
+        sub = info.annotation if info is not None else None
+        if isinstance(value, Mapping) and isinstance(sub, type) and issubclass(sub, BaseModel):
+            value = _canonical(value, sub)
+        out[name] = value
+    return out
+
+
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
     for key, value in over.items():
         if isinstance(value, Mapping) and isinstance(base.get(key), dict):
@@ -147,5 +162,5 @@ def load_config(
         _resolve_paths(data, file.parent)
     elif explicit:
         raise ConfigError(f"configuration file {file} does not exist")
-    _merge(data, env_overrides(env))
+    _merge(data, _canonical(env_overrides(env), RobotConfig))
     return config_from_dict(data, str(file))
