@@ -118,8 +118,9 @@ class SweepSettings(Section):
     ballast_measure_s: float | None = Field(default=0.5, gt=0.0, allow_inf_nan=False)
     """Measuring window of the ballast (its piston has a limited stroke): the smaller of
     this and ``measure_s``; None = ``measure_s``."""
-    rest_s: float = Field(default=1.0, ge=0.0, allow_inf_nan=False)
-    """Hold at PWM 0 between the two directions and after each motor."""
+    rest_s: float | None = Field(default=None, ge=0.0, allow_inf_nan=False)
+    """Hold at PWM 0 between the two directions and after each motor; None = ``settle_s``
+    (the motor must spin down as far as it spun up)."""
     command_rate_hz: float = Field(default=25.0, ge=20.0, le=200.0)
     """MOTORS frames per second (they double as the device's heartbeat)."""
     min_frames: int = Field(default=5, ge=3)
@@ -211,7 +212,8 @@ def plan_sweep(settings: SweepSettings, motors: Sequence[str] = MOTORS) -> tuple
     if len(set(motors)) != len(motors):
         raise ValueError(f"motor listed twice in {list(motors)}")
     words = sweep_words(settings.levels, settings.min_word, settings.max_word)
-    settle, rest = settings.settle_s, settings.rest_s
+    settle = settings.settle_s
+    rest = settings.rest_s if settings.rest_s is not None else settle
     steps: list[SweepStep] = []
     for m in motors:
         measure = settings.measure_for(m)
@@ -323,7 +325,7 @@ def estimate_speed(
     return SpeedEstimate(k, rms, stderr, drift, n, span, False)
 
 
-def quantisation_bound(t_s: Sequence[float], pulses_per_rev: float) -> float:
+def quantisation_bound(t_s: Sequence[float] | np.ndarray, pulses_per_rev: float) -> float:
     """Worst-case error (rad/s) of :func:`estimate_speed`'s slope at times ``t_s`` (s) when
     the only error is the encoder's truncation of phi to a multiple of q = 2 pi / R:
 
@@ -386,7 +388,7 @@ def fit_sweep(
             raise CalibrationError(
                 f"motor {m!r}: {against} of {len(moving)} moving samples turn against the "
                 f"sign of their PWM word; check sensing.encoder_signs.{m} and "
-                f"actuation.motor_signs.{m} (their product must be -1 here, or rewire)"
+                f"actuation.motor_signs.{m} (flip one of them)"
             )
         b = base.get(m) if base is not None else None
         b = b if b is not None else default_model(m)
@@ -407,23 +409,25 @@ def fit_sweep(
     return out
 
 
-def format_table(results: Sequence[StepResult], models: Mapping[str, MotorModel]) -> str:
-    """Plain-text report: one line per measured step (word, speed, frames, line residual in
-    counts, drift), then per fitted motor its samples, coefficients a0..a3 and RMS fit
-    residual in PWM words."""
+def format_table(
+    results: Sequence[StepResult], models: Mapping[str, MotorModel], *, steps: bool = True
+) -> str:
+    """Plain-text report: with ``steps`` one line per measured step (word, speed, frames,
+    line residual in rad, drift), then per fitted motor its samples, coefficients a0..a3
+    and RMS fit residual in PWM words."""
     lines = [
-        f"{'motor':8} {'pwm':>5} {'speed rad/s':>12} {'frames':>6} {'resid cnt':>9} "
+        f"{'motor':8} {'pwm':>5} {'speed rad/s':>12} {'frames':>6} {'resid rad':>9} "
         f"{'drift rad/s':>11}"
     ]
     for r in results:
-        if not r.step.measured:
+        if not r.step.measured or not steps:
             continue
         e = r.estimate
         lines.append(
             f"{r.step.motor:8} {r.step.word:>+5d} {e.speed_rad_s:>12.3f} {e.frames:>6d} "
             f"{e.residual_rad:>9.3f} {e.drift_rad_s:>+11.3f}" + ("  stalled" if e.stalled else "")
         )
-    lines.append("")
+    lines = [*lines, ""] if steps else []
     lines.append(
         f"{'motor':8} {'method':9} {'samples':>7} {'moving':>6}  "
         f"{'a0':>9} {'a1':>9} {'a2':>10} {'a3':>11}  {'fit rms (pwm)':>13}"
@@ -493,7 +497,9 @@ def add_calibration_key(text: str, value: str) -> tuple[str, str]:
             line = lines[last_dotted]
             ending = line[len(line.rstrip("\r\n")) :] or nl
             lines[last_dotted] = line.rstrip("\r\n") + ending
-            lines.insert(last_dotted + 1, _value_line("actuation.calibration_file", value) + ending)
+            lines.insert(
+                last_dotted + 1, "actuation." + _value_line("calibration_file", value) + ending
+            )
             new = "".join(lines)
             how = f"added actuation.calibration_file (line {last_dotted + 2})"
     if new is None:
@@ -852,7 +858,7 @@ def run_cli(
     except KeyboardInterrupt:
         out("auv calibrate: interrupted; neutral MOTORS sent, nothing written")
         return 1
-    out(format_table(results, models))
+    out(format_table(results, models, steps=False))
     full = {m: base.get(m, default_model(m)) for m in MOTORS} | models
     kept = [m for m in MOTORS if m not in models]
     out_path.parent.mkdir(parents=True, exist_ok=True)
