@@ -22,6 +22,9 @@ Positive = Annotated[float, Field(gt=0.0)]
 NonNegative = Annotated[float, Field(ge=0.0)]
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 
+FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
+"""The firmware sources and Makefile (build outputs go in firmware/build/)."""
+
 DEFAULT_WORLD = Path(__file__).parent / "worlds" / "pool.toml"
 """The default world: a pool with a wall ahead of the start (services/sim/worlds/pool.toml)."""
 
@@ -190,6 +193,36 @@ class DeviceConfig(Section):
         return v
 
 
+class HilSettings(Section):
+    """Firmware in the loop (``[sim.firmware]``): the simavr harness that runs the real
+    firmware (services/sim/hil.py) and the pin conversions; the firmware's own settings
+    are build options (firmware/README.md). Used when ``sim.hil`` is true."""
+
+    firmware_dir: Path = FIRMWARE_DIR
+    """Directory holding the firmware Makefile."""
+    realtime: bool = True
+    """Throttle the simulated AVR to wall clock; False runs it as fast as the host can
+    (several times real time: fine for protocol tests, wrong for timeout tests)."""
+    wait_for_open: bool = True
+    """Hold the AVR in reset until a client opens the pty, as a Uno resets on port open."""
+    sound_speed_m_s: Positive = 1480.0
+    """Speed of sound the harness times echoes with (m/s); the firmware's SOUND_SPEED_MPS
+    build option must match (both 1480 by default)."""
+    sonar_max_range_m: Positive = 5.0
+    """At or beyond this range the harness gives no echo (firmware SONAR_MAX_MM / 1000)."""
+    accel_lsb_per_g: Positive = 16384.0
+    """MPU-6050 accelerometer scale at +-2 g (LSB per g)."""
+    gyro_lsb_per_dps: Positive = 131.0
+    """MPU-6050 gyroscope scale at +-250 deg/s (LSB per deg/s)."""
+    pressure_full_scale_pa: Positive = 300_000.0
+    """Absolute pressure at which the analog transducer reaches ADC count 1023 (Pa); the
+    reading is proportional to absolute pressure: counts = 1023 * p_abs / full scale."""
+    encoder_ppr: Annotated[int, Field(gt=0)] = 48
+    """Encoder pulses per motor revolution R (same value as the sensing configuration)."""
+    start_timeout_s: Positive = 60.0
+    """How long :meth:`FirmwareInTheLoop.start` waits for the build and the pty path (s)."""
+
+
 class SimConfig(Section):
     """Everything the simulated robot needs: ``[sim]`` of the robot's TOML."""
 
@@ -200,3 +233,18 @@ class SimConfig(Section):
     plant: PlantConfig = PlantConfig()
     sensors: SensorConfig = SensorConfig()
     device: DeviceConfig = DeviceConfig()
+    hil: bool = False
+    """Firmware in the loop: the real firmware runs in simavr behind the pty and the plant
+    drives its pins (services/sim/hil_runner.py) instead of the simulated Arduino. The
+    device's PWM mapping, rates and pty link still apply; its HELLO, watchdog and
+    reset-on-open are the firmware's own then. ``auv up --sim --hil`` sets it."""
+    firmware: HilSettings = HilSettings()
+
+    @model_validator(mode="after")
+    def _same_encoders(self) -> SimConfig:
+        if self.firmware.encoder_ppr != self.sensors.encoder_ppr:
+            raise ValueError(
+                f"firmware.encoder_ppr = {self.firmware.encoder_ppr} must equal "
+                f"sensors.encoder_ppr = {self.sensors.encoder_ppr} (one encoder, one R)"
+            )
+        return self

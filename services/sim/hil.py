@@ -31,14 +31,25 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Annotated
+from typing import IO
 
-from pydantic import Field
+from services.sim.config import FIRMWARE_DIR, HilSettings
 
-from services.common.settings import Section
-
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
-"""The firmware sources and Makefile (build outputs go in firmware/build/)."""
+__all__ = [
+    "ATMOSPHERE_PA",
+    "FIRMWARE_DIR",
+    "NO_ECHO_MM",
+    "STANDARD_GRAVITY",
+    "FirmwareInTheLoop",
+    "HilError",
+    "HilSettings",
+    "accel_to_lsb",
+    "gyro_to_lsb",
+    "parse_pwm_line",
+    "pressure_to_adc",
+    "sonar_to_mm",
+    "speed_to_pulse_rate",
+]
 
 NO_ECHO_MM = 0xFFFF
 """Harness and wire value of a sonar with no echo (mm)."""
@@ -49,39 +60,9 @@ STANDARD_GRAVITY = 9.80665
 ATMOSPHERE_PA = 101_325.0
 """Standard atmosphere (Pa): the pressure pin's value until set_sensors says otherwise."""
 
-Positive = Annotated[float, Field(gt=0.0)]
-
 
 class HilError(RuntimeError):
     """The harness could not be built or started, or it stopped."""
-
-
-class HilSettings(Section):
-    """Settings of the firmware-in-the-loop wrapper (the firmware's own are build options)."""
-
-    firmware_dir: Path = FIRMWARE_DIR
-    """Directory holding the firmware Makefile."""
-    realtime: bool = True
-    """Throttle the simulated AVR to wall clock; False runs it as fast as the host can
-    (several times real time: fine for protocol tests, wrong for timeout tests)."""
-    wait_for_open: bool = True
-    """Hold the AVR in reset until a client opens the pty, as a Uno resets on port open."""
-    sound_speed_m_s: Positive = 1480.0
-    """Speed of sound the harness times echoes with (m/s); the firmware's SOUND_SPEED_MPS
-    build option must match (both 1480 by default)."""
-    sonar_max_range_m: Positive = 5.0
-    """At or beyond this range the harness gives no echo (firmware SONAR_MAX_MM / 1000)."""
-    accel_lsb_per_g: Positive = 16384.0
-    """MPU-6050 accelerometer scale at +-2 g (LSB per g)."""
-    gyro_lsb_per_dps: Positive = 131.0
-    """MPU-6050 gyroscope scale at +-250 deg/s (LSB per deg/s)."""
-    pressure_full_scale_pa: Positive = 300_000.0
-    """Absolute pressure at which the analog transducer reaches ADC count 1023 (Pa); the
-    reading is proportional to absolute pressure: counts = 1023 * p_abs / full scale."""
-    encoder_ppr: Annotated[int, Field(gt=0)] = 48
-    """Encoder pulses per motor revolution R (same value as the sensing configuration)."""
-    start_timeout_s: Positive = 60.0
-    """How long :meth:`FirmwareInTheLoop.start` waits for the build and the pty path (s)."""
 
 
 # --------------------------------------------------------------------------- conversions

@@ -7,6 +7,10 @@ It stands where the Arduino and the hardware stand: the bridge opens its pseudo-
 it would open ``/dev/ttyUSB0``. Ground truth (pose, contact, world file) is published on
 ``sim/truth`` at ``sim.device.truth_rate_hz``, for the dashboard and the tests only: no
 other service subscribes to it.
+
+With ``sim.hil`` (``auv up --sim --hil``) the real firmware runs in simavr behind the pty
+instead of the simulated Arduino, and the simulated vehicle drives its pins
+(services/sim/hil_runner.py); the bridge's side is unchanged.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from services.common.bus import BULK, Bus
 from services.common.messages import SimTruth
 from services.config import RobotConfig
 from services.sim.device import serve_pty, serve_tcp
+from services.sim.hil_runner import serve_hil
 from services.sim.world import load_world
 
 log = logging.getLogger(__name__)
@@ -34,7 +39,15 @@ async def run(cfg: RobotConfig) -> None:
         def on_truth(t: SimTruth) -> None:
             truth.put(t)
 
-        if dev.pty_link is not None:
+        if cfg.sim.hil:
+            await serve_hil(
+                cfg.sim,
+                world=world,
+                link=dev.pty_link,
+                on_truth=on_truth,
+                on_ready=lambda path: log.info("firmware in the loop pty=%s", path),
+            )
+        elif dev.pty_link is not None:
             await serve_pty(
                 cfg.sim,
                 world=world,
