@@ -74,7 +74,12 @@ class Scene3D:
         self._last: dict[str, Any] = {}
         self._ticks = 0
         scene = server.scene
-        server.gui.configure_theme(control_layout="collapsible", show_share_button=False)
+        server.gui.configure_theme(
+            control_layout="floating",
+            control_width="small",
+            dark_mode=True,
+            show_share_button=False,
+        )
         server.initial_camera.position = (-3.0, -3.0, 2.0)
         server.initial_camera.look_at = (0.0, 0.0, -0.5)
         # Water surface at z = 0, seen from above and below.
@@ -189,7 +194,20 @@ class Scene3D:
                 color=colour,
                 position=tuple(sp.center),
             )
+        self._frame_camera(pool.origin[0], pool.origin[1], pool.length, pool.width, pool.depth)
         self.world_drawn = str(spec.name)
+
+    def _frame_camera(
+        self, cx: float, cy: float, length: float, width: float, depth: float
+    ) -> None:
+        """Look at the whole pool from above one corner (new clients and connected ones)."""
+        look = (cx, cy, -depth / 2)
+        eye = (cx - 0.55 * length, cy - 0.9 * width, 0.45 * length)
+        self.server.initial_camera.position = eye
+        self.server.initial_camera.look_at = look
+        for client in self.server.get_clients().values():
+            client.camera.position = eye
+            client.camera.look_at = look
 
     def _set(self, key: str, value: Any, assign: Any) -> None:
         if self._last.get(key) != value:

@@ -14,7 +14,6 @@ let info = { rate_hz: 20, history_s: 30, teleop_max_rad_s: 30, open_read: true, 
 let history = []; // rows: [t_s, planner thrust, steer, ballast, actuation thrust, steer, ballast]
 let lastFrame = null;
 const clientId = "tab-" + Array.from(crypto.getRandomValues(new Uint8Array(6)), (b) => b.toString(16).padStart(2, "0")).join("");
-let seq = 0;
 
 // ------------------------------------------------------------------ token
 function takeTokenFromFragment() {
@@ -176,9 +175,25 @@ async function mission() {
 
 // Teleop: sent only while fresh. Losing focus, hiding the page or unplugging the gamepad
 // stops sending and releases the lease; actuation drops the override when the ttl lapses.
+// The requests themselves go from a Web Worker (teleop-worker.js) at 10 Hz.
 const keys = new Set();
 const KEYMAP = { w: ["thrust", 1], s: ["thrust", -1], a: ["steer", -1], d: ["steer", 1], r: ["ballast", 1], f: ["ballast", -1] };
 let padIndex = null, holding = false, sending = false;
+const worker = new Worker("/static/teleop-worker.js");
+worker.onmessage = (ev) => {
+  const m = ev.data;
+  if (m.type === "result") {
+    if (m.status === 200) return;
+    const d = m.data && m.data.detail;
+    if (m.status === 409 && d && d.error === "stale") return;
+    say(m.status === 409 && d && d.error === "busy" ? `teleop held by ${d.holder}` : `teleop refused: HTTP ${m.status}` + (m.status === 401 ? " (token?)" : ""), true);
+    stopTeleop("refused");
+  } else if (m.type === "released") {
+    say(`teleop released (${m.why})` + (m.status === 200 ? "" : `: HTTP ${m.status}`), m.status !== 200);
+  } else if (m.type === "quiet") {
+    stopTeleop("page went quiet");
+  }
+};
 function fresh() { return document.visibilityState === "visible" && document.hasFocus(); }
 function readInput() {
   const out = { thrust: 0, steer: 0, ballast: 0 };
@@ -197,31 +212,22 @@ function readInput() {
   for (const m of MOTORS) out[m] = Math.max(-1, Math.min(1, out[m])) * scale;
   return { out, active };
 }
-async function release(why) {
+function stopTeleop(why) {
   holding = false;
   $("teleop").checked = false;
   if (!sending) return;
   sending = false;
-  const r = await post("/api/teleop?client=" + clientId, undefined, "DELETE");
-  say(`teleop released (${why})` + (r.ok ? "" : `: HTTP ${r.status}`), !r.ok);
+  $("cmd").textContent = "teleop off";
+  worker.postMessage({ type: "stop", why, token: token(), client: clientId });
 }
-async function teleopTick() {
+function teleopTick() {
   const { out, active } = readInput();
-  if (active) holding = true;
-  if (holding && !$("teleop").checked) $("teleop").checked = true;
-  if (!$("teleop").checked) holding = false;
-  if (!fresh()) { if (sending || holding) release("page lost focus"); return; }
-  if (!holding) { if (sending) release("teleop off"); return; }
-  seq += 1;
-  const body = Object.assign({ client: clientId, client_seq: seq, ttl_ms: 500 }, out);
-  $("cmd").textContent = `teleop → thrust ${out.thrust.toFixed(1)}, steer ${out.steer.toFixed(1)}, ballast ${out.ballast.toFixed(1)} rad/s`;
+  if (active && !holding) { holding = true; $("teleop").checked = true; }
+  if (!fresh()) { if (sending || holding) stopTeleop("page lost focus"); return; }
+  if (!holding) { if (sending) stopTeleop("teleop off"); return; }
   sending = true;
-  const r = await post("/api/teleop", body);
-  if (!r.ok) {
-    const d = r.data && r.data.detail;
-    say(r.status === 409 && d && d.error === "busy" ? `teleop held by ${d.holder}` : `teleop refused: HTTP ${r.status}`, true);
-    if (r.status !== 409 || (d && d.error === "busy")) { holding = false; sending = false; $("teleop").checked = false; }
-  }
+  $("cmd").textContent = `teleop → thrust ${out.thrust.toFixed(1)}, steer ${out.steer.toFixed(1)}, ballast ${out.ballast.toFixed(1)} rad/s`;
+  worker.postMessage(Object.assign({ type: "input", token: token(), client: clientId, ttl_ms: 500 }, out));
 }
 
 function bindInput() {
@@ -230,20 +236,20 @@ function bindInput() {
   $("mission").onclick = mission;
   $("token").onchange = () => { localStorage.setItem("auv-token", token()); if (!info.open_read && ws) ws.close(); };
   $("speed").oninput = () => { $("speed-val").textContent = $("speed").value + "%"; };
-  $("teleop").onchange = () => { holding = $("teleop").checked; if (!holding) release("teleop off"); };
+  $("teleop").onchange = () => { holding = $("teleop").checked; if (!holding) stopTeleop("teleop off"); };
   window.addEventListener("keydown", (ev) => {
     if (ev.target instanceof HTMLInputElement && ev.target.type !== "checkbox" && ev.target.type !== "range") return;
     const k = ev.key.toLowerCase();
     if (k === " ") { ev.preventDefault(); estop(); return; }
-    if (k === "escape") { keys.clear(); release("Esc"); return; }
+    if (k === "escape") { keys.clear(); stopTeleop("Esc"); return; }
     if (k === "t") { $("teleop").checked = !$("teleop").checked; $("teleop").onchange(); return; }
     if (KEYMAP[k]) { keys.add(k); ev.preventDefault(); }
   });
   window.addEventListener("keyup", (ev) => keys.delete(ev.key.toLowerCase()));
-  window.addEventListener("blur", () => { keys.clear(); setTimeout(() => { if (!fresh()) release("page lost focus"); }, 0); });
-  document.addEventListener("visibilitychange", () => { if (document.visibilityState !== "visible") { keys.clear(); release("page hidden"); } });
+  window.addEventListener("blur", () => { keys.clear(); setTimeout(() => { if (!fresh()) stopTeleop("page lost focus"); }, 0); });
+  document.addEventListener("visibilitychange", () => { if (document.visibilityState !== "visible") { keys.clear(); stopTeleop("page hidden"); } });
   window.addEventListener("gamepadconnected", (ev) => { padIndex = ev.gamepad.index; $("pad").textContent = "gamepad: " + ev.gamepad.id; });
-  window.addEventListener("gamepaddisconnected", () => { padIndex = null; $("pad").textContent = "no gamepad"; release("gamepad disconnected"); });
+  window.addEventListener("gamepaddisconnected", () => { padIndex = null; $("pad").textContent = "no gamepad"; stopTeleop("gamepad disconnected"); });
 }
 
 async function main() {
