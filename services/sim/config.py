@@ -221,6 +221,8 @@ class HilSettings(Section):
     """Encoder pulses per motor revolution R (same value as the sensing configuration)."""
     start_timeout_s: Positive = 60.0
     """How long :meth:`FirmwareInTheLoop.start` waits for the build and the pty path (s)."""
+    speed_log_s: Positive = 30.0
+    """The sim service logs the simulated AVR's real-time factor this often (s)."""
 
 
 class SimConfig(Section):

@@ -12,9 +12,10 @@ outputs back::
         hil.set_sensors(sonar_m=(1.2, None, 3.0, 3.0, 0.4, 2.0), depth_pa=109_000.0)
         thrust, steer, ballast = hil.motors()    # signed PWM words, -255..255
 
-Threads, not asyncio: one daemon thread reads the harness's stdout. Every method returns
-at once except :meth:`start` (runs ``make`` and waits for the pty path: call it through
-``asyncio.to_thread`` from a service) and :meth:`close`.
+Threads, not asyncio: one daemon thread reads the harness's stdout; commands may be sent
+from any thread (each line is written whole). Every method returns at once except
+:meth:`clock` (waits for the harness's reply), :meth:`start` (runs ``make`` and waits for
+the pty path) and :meth:`close`: call those through ``asyncio.to_thread`` from a service.
 
 Units: sonar ranges in m, specific force in m/s^2, angular rates in rad/s (FLU body frame,
 as the IMU is mounted aligned with it), absolute pressure in Pa, motor-shaft speeds in
@@ -155,6 +156,7 @@ class FirmwareInTheLoop:
         self._pwm_t_us = 0
         self._pwm_changes = 0
         self._pwm_cv = threading.Condition(self._lock)
+        self._stdin_lock = threading.Lock()  # whole command lines from any thread
         self._clock_reply: list[tuple[int, int]] = []
         self._port: str | None = None
 
@@ -266,8 +268,9 @@ class FirmwareInTheLoop:
         proc = self._proc
         if proc is None or proc.stdin is None or proc.poll() is not None:
             raise HilError(f"harness is not running: {self._stderr_text()}")
-        proc.stdin.write(line + "\n")
-        proc.stdin.flush()
+        with self._stdin_lock:
+            proc.stdin.write(line + "\n")
+            proc.stdin.flush()
 
     def set_sensors(
         self,

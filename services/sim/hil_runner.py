@@ -44,7 +44,7 @@ import numpy as np
 from services.bridge.protocol import NO_ECHO, PWM_MAX
 from services.common.messages import SimTruth
 from services.sim.config import DeviceConfig, SimConfig
-from services.sim.hil import FirmwareInTheLoop
+from services.sim.hil import FirmwareInTheLoop, HilError
 from services.sim.physics import Plant, State
 from services.sim.sensors import ACCEL_LSB_PER_G, G0, GYRO_LSB_PER_DEG_S, SensorModel
 from services.sim.world import World, load_world
@@ -215,11 +215,6 @@ async def serve_hil(
     vehicle = HilVehicle(cfg, world)
     fil = hil if hil is not None else FirmwareInTheLoop(cfg.firmware)
     link_path = Path(link) if link is not None else cfg.device.pty_link
-    loop = asyncio.get_running_loop()
-    dev = cfg.device
-    tick = 1.0 / dev.physics_rate_hz
-    pins_every = dev.sensor_period_ms / 1000.0
-    truth_every = 1.0 / dev.truth_rate_hz
     port = ""
     try:
         port = await asyncio.to_thread(fil.start)
@@ -228,33 +223,10 @@ async def serve_hil(
         log.info("hil pty=%s link=%s world=%s", port, link_path, vehicle.world.source)
         if on_ready is not None:
             on_ready(port)
-        t0 = loop.time()
-        next_pins = next_truth = 0.0
-        k = 0
-        while stop is None or not stop.is_set():
-            now = loop.time() - t0
-            vehicle.advance(now, fil.motors())
-            if now >= next_pins:
-                p = vehicle.pins()
-                fil.set_sensors(
-                    sonar_m=p.sonar_m,
-                    accel_m_s2=p.accel_m_s2,
-                    gyro_rad_s=p.gyro_rad_s,
-                    pressure_pa=p.pressure_pa,
-                    motor_speed_rad_s=p.motor_speed_rad_s,
-                )
-                next_pins += pins_every
-                if next_pins < now:  # fell behind: no burst of stale updates
-                    next_pins = now + pins_every
-            if on_truth is not None and now >= next_truth:
-                on_truth(vehicle.take_truth())
-                next_truth = now + truth_every
-            k += 1
-            delay = t0 + k * tick - loop.time()
-            if delay < -1.0:  # far behind (suspended?): do not catch up in a burst
-                k = math.ceil((loop.time() - t0) / tick)
-                delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
+        async with asyncio.TaskGroup() as tg:
+            speed = tg.create_task(_log_speed(fil, cfg.firmware.speed_log_s), name="speed")
+            await _step_loop(fil, vehicle, cfg, on_truth, stop)
+            speed.cancel()
     finally:
         if link_path is not None and port:
             _unlink(link_path, port)
@@ -262,3 +234,62 @@ async def serve_hil(
         # and shielded so a second cancellation cannot leave it running.
         await asyncio.shield(asyncio.to_thread(fil.close))
         log.info("hil harness stopped")
+
+
+async def _log_speed(fil: FirmwareInTheLoop, every_s: float) -> None:
+    """Log the simulated AVR's real-time factor (simulated / wall time) every ``every_s``."""
+    prev: tuple[int, int] | None = None
+    while True:
+        try:
+            sim1, wall1 = await asyncio.to_thread(fil.clock)
+        except HilError as exc:  # the step loop notices a dead harness; this only logs
+            log.warning("hil clock unanswered: %s", exc)
+            prev = None
+        else:
+            if prev is not None:
+                dw = max(wall1 - prev[1], 1)
+                log.info("hil real_time_factor=%.3f over_s=%.1f", (sim1 - prev[0]) / dw, dw / 1e6)
+            prev = (sim1, wall1)
+        await asyncio.sleep(every_s)
+
+
+async def _step_loop(
+    fil: FirmwareInTheLoop,
+    vehicle: HilVehicle,
+    cfg: SimConfig,
+    on_truth: TruthCallback | None,
+    stop: asyncio.Event | None,
+) -> None:
+    """Step the vehicle in real time: motors from the pins, sensors to the pins, truth."""
+    loop = asyncio.get_running_loop()
+    dev = cfg.device
+    tick = 1.0 / dev.physics_rate_hz
+    pins_every = dev.sensor_period_ms / 1000.0
+    truth_every = 1.0 / dev.truth_rate_hz
+    t0 = loop.time()
+    next_pins = next_truth = 0.0
+    k = 0
+    while stop is None or not stop.is_set():
+        now = loop.time() - t0
+        vehicle.advance(now, fil.motors())
+        if now >= next_pins:
+            p = vehicle.pins()
+            fil.set_sensors(
+                sonar_m=p.sonar_m,
+                accel_m_s2=p.accel_m_s2,
+                gyro_rad_s=p.gyro_rad_s,
+                pressure_pa=p.pressure_pa,
+                motor_speed_rad_s=p.motor_speed_rad_s,
+            )
+            next_pins += pins_every
+            if next_pins < now:  # fell behind: no burst of stale updates
+                next_pins = now + pins_every
+        if on_truth is not None and now >= next_truth:
+            on_truth(vehicle.take_truth())
+            next_truth = now + truth_every
+        k += 1
+        delay = t0 + k * tick - loop.time()
+        if delay < -1.0:  # far behind (suspended?): do not catch up in a burst
+            k = math.ceil((loop.time() - t0) / tick)
+            delay = 0.0
+        await asyncio.sleep(max(delay, 0.0))
