@@ -49,7 +49,10 @@ class PortBusyError(RuntimeError):
 def bind_socket(host: str, port: int) -> socket.socket:
     """A listening TCP socket on ``host:port``; :class:`PortBusyError` names a busy port."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    # proto=IPPROTO_TCP matters: asyncio sets TCP_NODELAY only on accepted sockets whose
+    # proto says TCP; without it every keep-alive response waited ~40 ms (Nagle against
+    # the client's delayed ACK).
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))

@@ -309,3 +309,21 @@ def test_teleop_model_bounds_from_configuration() -> None:
         with pytest.raises(ValidationError) as err:
             model.model_validate({"client": "c", "client_seq": 0, **bad})
         assert err.value.errors()[0]["loc"] == (field,)
+
+
+# ---------------------------------------------------------------------------- service socket
+def test_http_socket_is_tcp_so_asyncio_sets_nodelay() -> None:
+    """Without proto=IPPROTO_TCP asyncio skips TCP_NODELAY on accepted sockets, and every
+    keep-alive response waited ~40 ms (measured: 43-48 ms per request, 2.6 ms with it)."""
+    import socket
+
+    from dashboard.service import PortBusyError, bind_socket
+
+    sock = bind_socket("127.0.0.1", 0)
+    try:
+        assert sock.proto == socket.IPPROTO_TCP
+        port = sock.getsockname()[1]
+        with pytest.raises(PortBusyError, match=f"dashboard.port {port}"):
+            bind_socket("127.0.0.1", port)
+    finally:
+        sock.close()
