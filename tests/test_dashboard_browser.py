@@ -198,9 +198,11 @@ def browser_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[st
         assert feeder.ready.wait(10) and feeder.error is None, feeder.error
         yield base, token, feeder
     finally:
-        if feeder is not None:
-            feeder.stop()
-        procs.close()
+        try:
+            if feeder is not None:
+                feeder.stop()
+        finally:
+            procs.close()  # whatever the feeder did, no process outlives the module
 
 
 def _not_blank(png: bytes) -> tuple[bool, float, int]:
