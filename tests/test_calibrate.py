@@ -442,3 +442,44 @@ def test_dry_run_opens_nothing(tmp_path: Path) -> None:
     assert not (tmp_path / "motors.toml").exists()
     bad = argparse.Namespace(config=tmp_path / "none.toml", dry_run=True, levels=2)
     assert run_cli(bad, out=lines.append) == 2 and "levels" in lines[-1]
+
+
+def test_one_motor_keeps_the_others_and_their_settings(tmp_path: Path) -> None:
+    """--motor ballast rewrites only the ballast entry; the existing file's other motors and
+    the ballast's dead band and depth gain (not measured by the sweep) survive."""
+    from dataclasses import replace
+
+    from services.actuation.motor_model import default_models, save_calibration
+
+    old = default_models()
+    old["thrust"] = replace(old["thrust"], forward=(30.0, 7.0, 0.0, 0.0), method="magnitude")
+    old["ballast"] = replace(old["ballast"], dead_band_rad_s=1.5, depth_gain_per_m=0.02)
+    cal = tmp_path / "mine.toml"
+    save_calibration(cal, old)
+    cfg_file = tmp_path / "auv0.toml"
+    cfg_file.write_text('# mine\n[actuation]\ncalibration_file = "mine.toml" # kept\n')
+    lines: list[str] = []
+    args = argparse.Namespace(
+        config=cfg_file, sim=True, levels=4, settle=0.4, measure=0.2, motor="ballast"
+    )
+    assert run_cli(args, out=lines.append) == 0, "\n".join(lines)
+    new = load_calibration(cal)
+    assert new["thrust"] == old["thrust"] and new["steer"] == old["steer"]
+    b = new["ballast"]
+    assert b.method == "magnitude" and len(b.samples) == 8
+    assert (b.dead_band_rad_s, b.depth_gain_per_m) == (1.5, 0.02)
+    assert b.pwm(15.0) == pytest.approx(15.0 * 8.5, rel=0.1)  # settle 2.7 tau: coarse, but fitted
+    assert cfg_file.read_text() == '# mine\n[actuation]\ncalibration_file = "mine.toml" # kept\n'
+    assert "Not recalibrated (kept): thrust, steer." in cal.read_text()
+    assert any("already set" in ln for ln in lines)
+
+
+def test_missing_port_says_check_port() -> None:
+    async def go() -> None:
+        link = Link(lambda: SerialTransport("/nonexistent/ttyUSB9"))
+        await run_sweep(
+            link, plan_sweep(SHORT, ["steer"]), SensingConfig(), dict.fromkeys(MOTORS, 1), SHORT
+        )
+
+    with pytest.raises(CalibrationError, match="Check --port"):
+        asyncio.run(go())

@@ -538,14 +538,15 @@ async def run_sweep(
     """Run ``plan`` on the device behind ``link``; returns one result per measured step.
 
     Opens the link and waits for HELLO, then for each step sends its MOTORS words at
-    once and every 1 / ``command_rate_hz`` s; the step's clock starts at the firmware time
-    of the first SENSORS frame after the switch, the window is [start + settle, start +
-    settle + measure]. Raises :class:`CalibrationError` if the device resets (a new
-    HELLO), its watchdog trips in a window, SENSORS stop, a window holds fewer than
-    ``min_frames`` frames, or the port cannot be opened (for example the bridge service
-    holds it). Always finishes by stopping its sender and sending neutral MOTORS (0, 0, 0)
-    last, then closing the link, whatever happened (error or cancellation).
-    """
+    once and every 1 / ``command_rate_hz`` s; the step's clock starts one SENSORS period
+    after the firmware time of the newest SENSORS frame on hand once the first one after
+    the switch has arrived (older buffered frames predate the command), the window is
+    [start + settle, start + settle + measure]. Raises :class:`CalibrationError` if the
+    device resets (a new HELLO), its watchdog trips in a window, SENSORS stop, a window
+    holds fewer than ``min_frames`` frames, or the port cannot be opened (for example the
+    bridge service holds it). Always finishes by stopping its sender and sending neutral
+    MOTORS (0, 0, 0) last, then closing the link, whatever happened (error or
+    cancellation)."""
     from services.bridge.protocol import Hello, Motors, Sensors, StatusFlag
     from services.bridge.transport import HelloTimeout, TransportError
 
@@ -577,10 +578,13 @@ async def run_sweep(
         except HelloTimeout as exc:
             raise CalibrationError(f"{exc}: is the robot powered and on this port?") from exc
         except TransportError as exc:
-            raise CalibrationError(
-                f"{exc}. If the bridge service runs on this port, stop it first (auv up, or "
+            hint = (
+                "If the bridge service runs on this port, stop it first (auv up, or "
                 "systemctl stop auv-bridge): only one program may drive the motors"
-            ) from exc
+                if "lock" in str(exc).lower() or "busy" in str(exc).lower()
+                else "Check --port (or bridge.port) and that the robot is connected"
+            )
+            raise CalibrationError(f"{exc}. {hint}") from exc
         period = 1.0 / settings.command_rate_hz
         if period >= hello.watchdog_ms / 1000.0 / 2.0:
             raise CalibrationError(
@@ -625,7 +629,14 @@ async def run_sweep(
         for i, step in enumerate(plan):
             current[0] = step.pwm
             await send(step.pwm)
+            # Frames that were already buffered (or, with the simulator in this process,
+            # generated in a burst after a stall) predate the command: start the step's
+            # clock at the newest frame on hand, plus one period of margin.
             _, t0 = await next_sensors()
+            await asyncio.sleep(0)
+            while not queue.empty():
+                _, t0 = await next_sensors()
+            t0 += hello.sensor_period_ms
             t_start = t0 + round(step.settle_s * 1000.0)
             t_end = t_start + round(step.measure_s * 1000.0)
             times: list[int] = []
@@ -861,23 +872,32 @@ def run_cli(
     out(format_table(results, models, steps=False))
     full = {m: base.get(m, default_model(m)) for m in MOTORS} | models
     kept = [m for m in MOTORS if m not in models]
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    save_calibration(
-        out_path,
-        full,
-        header=(
-            "Motor calibration written by `auv calibrate`"
-            + (" against the SIMULATED robot" if opt("sim", False) else f" on {port}")
-            + f", {datetime.date.today().isoformat()}.\n"
-            + f"Sweep: {settings.levels} levels {settings.min_word}..{settings.max_word}, "
-            f"settle {settings.settle_s} s, measure {settings.measure_s} s."
-            + (f"\nNot recalibrated (kept): {', '.join(kept)}." if kept else "")
-        ),
-    )
+    try:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        _save(out_path, full, settings, kept, "the SIMULATED robot" if opt("sim", False) else port)
+    except OSError as exc:
+        out(f"auv calibrate: cannot write {out_path}: {exc}")
+        return 1
     out(f"wrote {out_path} (version 1; motors fitted: {', '.join(models)})")
     try:
         out(ensure_config_key(config_path, out_path))
-    except CalibrationError as exc:
+    except (CalibrationError, OSError) as exc:
         out(f"{config_path}: {exc}")
         return 1
     return 0
+
+
+def _save(
+    path: Path, models: Mapping[str, MotorModel], s: SweepSettings, kept: list[str], what: str
+) -> None:
+    today = datetime.date.today().isoformat()
+    save_calibration(
+        path,
+        models,
+        header=(
+            f"Motor calibration written by `auv calibrate` against {what}, {today}.\n"
+            f"Sweep: {s.levels} levels {s.min_word}..{s.max_word}, settle {s.settle_s} s, "
+            f"measure {s.measure_s} s."
+            + (f"\nNot recalibrated (kept): {', '.join(kept)}." if kept else "")
+        ),
+    )
