@@ -299,7 +299,7 @@ def test_hil_sensors_at_50hz_match_truth(hil_stack: Stack) -> None:
     seqs = [f.seq for _, f in frames]
     lost = sum((b - a) % 65536 - 1 for a, b in itertools.pairwise(seqs))
     print(f"\nSENSORS {rate:.2f} Hz over {span_s:.1f} s (firmware clock), {lost} lost")
-    assert 49.0 < rate < 51.0 and lost <= 2
+    assert 49.0 < rate < 51.0 and lost <= 2, (rate, lost)
     t_truth = [a for a, _ in truths]
     errors: list[float] = []
     echoes = readings = 0
@@ -318,7 +318,7 @@ def test_hil_sensors_at_50hz_match_truth(hil_stack: Stack) -> None:
     med = statistics.median(errors)
     p90 = statistics.quantiles(errors, n=10)[-1]
     print(f"ranges vs truth: {echoes}/{readings} echoes, |err|/(2 cm + 2 %): median {med:.2f}")
-    assert echoes > 0.6 * readings
+    assert echoes > 0.6 * readings, (echoes, readings)
     assert med < 1.0 and p90 < 3.0, (med, p90)
 
 
@@ -369,6 +369,13 @@ def test_hil_ctrl_c_and_same_outcome_as_simulated_device(hil_stack: Stack) -> No
     alive = hil_stack.stop()
     assert not alive, f"still running after Ctrl-C: {alive}"
     assert any("harness" in p for p in hil_stack.seen.values())
+    rtf = [
+        float(line.split("real_time_factor=")[1].split()[0])
+        for line in hil_stack.procs.log(f"launcher-{hil_stack.keys.robot}").splitlines()
+        if "real_time_factor=" in line
+    ]
+    print(f"\nAVR real-time factor in the stack, every 30 s: {rtf}")
+    assert rtf and all(abs(f - 1.0) < 0.05 for f in rtf)
     hil = TRIALS.get("hil")
     assert hil is not None, "the HIL wall trial did not run"
     with run_stack(hil_stack.procs, f"ref{os.getpid()}", hil=False) as ref_stack:

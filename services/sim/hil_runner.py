@@ -246,11 +246,14 @@ async def _log_speed(fil: FirmwareInTheLoop, every_s: float) -> None:
             log.warning("hil clock unanswered: %s", exc)
             prev = None
         else:
-            if prev is not None:
+            if sim1 == 0:  # the AVR is held in reset until the bridge opens the port
+                prev = None
+            elif prev is not None:
                 dw = max(wall1 - prev[1], 1)
                 log.info("hil real_time_factor=%.3f over_s=%.1f", (sim1 - prev[0]) / dw, dw / 1e6)
-            prev = (sim1, wall1)
-        await asyncio.sleep(every_s)
+            if sim1:
+                prev = (sim1, wall1)
+        await asyncio.sleep(every_s if prev is not None else 1.0)
 
 
 async def _step_loop(
