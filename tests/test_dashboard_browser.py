@@ -318,6 +318,14 @@ def test_page_renders_teleop_and_estop_reach_the_bus(
             page.wait_for_function(
                 "document.getElementById('msg').textContent === 'e-stop requested'", timeout=10000
             )
+            # A dropped telemetry connection comes back by itself, and frames flow again.
+            page.evaluate("window.__frames = 0; window.__ws0 = ws; ws.close()")
+            page.wait_for_function(
+                "ws !== window.__ws0 && document.getElementById('conn').textContent === 'live'",
+                timeout=15000,
+            )
+            page.evaluate("ws.addEventListener('message', () => { window.__frames += 1; })")
+            page.wait_for_function("window.__frames >= 5", timeout=15000)
             errors = [c for c in console if c.startswith(("error", "pageerror"))]
             assert errors == [], errors
         finally:
