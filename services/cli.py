@@ -21,6 +21,7 @@ def _browser_host(bind: str) -> str:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Start router, (simulated robot,) bridge, sensing, planner, actuation, dashboard."""
+    from services.common.runtime import run_cancellable
     from services.config import load_config
     from services.launcher import Supervisor, child_env, endpoint_env, stack_specs
 
@@ -64,10 +65,19 @@ def cmd_up(args: argparse.Namespace) -> int:
             )
             if created:
                 lines.append(f"control token (new, stored in {cfg.dashboard.token_file}): {token}")
-    specs = stack_specs(sim=args.sim, hil=args.hil, port=args.port, link=link, dashboard=dashboard)
+    specs = stack_specs(
+        sim=args.sim,
+        hil=args.hil,
+        port=args.port,
+        link=link,
+        dashboard=dashboard,
+        surface_pa=cfg.sim.plant.atmospheric_pressure_pa,
+    )
     sup = Supervisor(specs, child_env(str(args.config) if args.config else None, extra))
     try:
-        asyncio.run(sup.run("\n".join(["stack up:", *lines, "Ctrl-C stops everything."])))
+        # SIGINT and SIGTERM both cancel the supervisor, which stops every child.
+        ready = "\n".join(["stack up:", *lines, "Ctrl-C stops everything."])
+        asyncio.run(run_cancellable(sup.run(ready)))
     except KeyboardInterrupt:
         pass
     finally:

@@ -162,11 +162,15 @@ def stack_specs(
     port: str | None,
     link: str,
     dashboard: bool,
+    surface_pa: float = 101325.0,
 ) -> list[ProcessSpec]:
     """The processes of one stack, router first."""
     specs = [ProcessSpec("router", "services.router")]
     if sim:
         sim_env = {"AUV_SIM__DEVICE__PTY_LINK": link}
+        # The simulated robot may start submerged: give sensing its exact surface
+        # reading instead of averaging the first frames (sensors.py: raw = Pa).
+        sensing_env = {"AUV_SENSING__SURFACE_READING": str(surface_pa)}
         if hil:
             sim_env["AUV_SIM__HIL"] = "true"
         specs.append(ProcessSpec("sim", "services.sim", env=sim_env))
@@ -175,9 +179,10 @@ def stack_specs(
         if port is None:
             raise ValueError("a real robot needs --port (e.g. /dev/ttyUSB0)")
         bridge_port = port
+        sensing_env = {}
     specs += [
         ProcessSpec("bridge", "services.bridge", env={"AUV_BRIDGE__PORT": bridge_port}),
-        ProcessSpec("sensing", "services.sensing"),
+        ProcessSpec("sensing", "services.sensing", env=sensing_env),
         ProcessSpec("planner", "services.planner"),
         ProcessSpec("actuation", "services.actuation"),
     ]

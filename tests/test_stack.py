@@ -25,6 +25,7 @@ from services.common.keys import Keys
 from services.common.messages import (
     ActuationCommand,
     BridgeStatus,
+    EstimatedState,
     SensorFrame,
     SimTruth,
 )
@@ -136,6 +137,11 @@ def test_stack_comes_up_and_drives(stack: Stack) -> None:
                 sum((a - b) ** 2 for a, b in zip(t1.position_m, t0.position_m, strict=True)) ** 0.5
             )
             assert moved > 0.05, f"the robot did not move: {t0.position_m} -> {t1.position_m}"
+            # Sensing's pressure depth closes on the true depth (the robot starts submerged).
+            est = bus.subscribe(k.state, EstimatedState, latest=True)
+            e = await asyncio.wait_for(est.get(), 3)
+            t = await truth.get()
+            assert abs(e.depth_m - t.depth_m) < 0.05, (e.depth_m, t.depth_m)
             st = await asyncio.wait_for(status.get(), 3)
             assert st.connected and st.firmware.startswith("auv-sim")
             assert st.frames_rx > 100
@@ -203,10 +209,25 @@ def test_serial_link_lost_and_reopened(stack: Stack) -> None:
     asyncio.run(main())
 
 
-def test_ctrl_c_stops_everything(stack: Stack) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_signal_stops_everything(stack: Stack, sig: int, tmp_path: Path) -> None:
+    if sig == signal.SIGTERM:  # the module's stack is gone: a second one for this signal
+        port = free_port()
+        stack.endpoint = f"tcp/127.0.0.1:{port}"
+        stack.launcher = stack.procs.start(
+            "launcher2",
+            [sys.executable, "-m", "services.cli", "up", "--sim", "--no-dashboard",
+             "--zenoh", stack.endpoint],
+            {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": ROBOT + "2"},
+        )
+        wait_port(port, 20)
+        deadline = time.monotonic() + 20
+        while len(stack.children()) < 6:
+            assert time.monotonic() < deadline, stack.children()
+            time.sleep(0.2)
     kids = stack.children()
     assert {"router", "sim", "bridge", "sensing", "planner", "actuation"} <= set(kids)
-    stack.launcher.send_signal(signal.SIGINT)
+    stack.launcher.send_signal(sig)
     rc = stack.launcher.wait(15)
     assert rc == 0
     time.sleep(0.2)
@@ -215,5 +236,5 @@ def test_ctrl_c_stops_everything(stack: Stack) -> None:
             not Path(f"/proc/{pid}").exists()
             or "Z" in Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
         ), f"{name} (pid {pid}) still running after Ctrl-C"
-    log = stack.procs.log("launcher")
+    log = stack.procs.log("launcher" if sig == signal.SIGINT else "launcher2")
     assert "stack up:" in log and stack.endpoint in log

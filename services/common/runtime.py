@@ -57,7 +57,8 @@ def base_parser(service: str) -> argparse.ArgumentParser:
     return parser
 
 
-async def _run_cancellable(coro: Awaitable[None]) -> None:
+async def run_cancellable(coro: Awaitable[None]) -> None:
+    """Await ``coro``; SIGINT or SIGTERM cancels it (so its cleanup runs) and returns."""
     loop = asyncio.get_running_loop()
     task = asyncio.ensure_future(coro)
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -99,9 +100,9 @@ def main_entry(
     log.info("start pid=%d", os.getpid())
     try:
         if parser is not None and run.__code__.co_argcount >= 2:
-            asyncio.run(_run_cancellable(run(cfg, args)))
+            asyncio.run(run_cancellable(run(cfg, args)))
         else:
-            asyncio.run(_run_cancellable(run(cfg)))
+            asyncio.run(run_cancellable(run(cfg)))
     except KeyboardInterrupt:
         pass
     except Exception:

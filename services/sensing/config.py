@@ -71,6 +71,10 @@ class SensingConfig(Section):
     gives 0.3 m/s at 30 rad/s (SPEC 6: a top speed of a few tens of cm/s)."""
     surface_calibration_samples: int = Field(default=25, ge=1)
     """Pressure frames averaged at start (robot at the surface) to find d_atm."""
+    surface_reading: float | None = Field(default=None, gt=0.0)
+    """A known transducer reading at the surface, d_atm (transducer units); None: the
+    average of the first frames, taken with the robot at the surface. The simulated
+    robot can start submerged, so `auv up --sim` sets its exact value."""
     max_gap_s: float = Field(default=0.5, gt=0.0)
     """A gap between frames longer than this restarts the differentiators and
     integrators' last samples (the estimate itself is kept)."""

@@ -65,6 +65,8 @@ class StateEstimator:
         ]
         self._mounts = dict(cfg.sonar_mount_m)
         self._surface = SurfaceCalibrator(cfg.surface_calibration_samples)
+        if cfg.surface_reading is not None:
+            self._surface.set(cfg.surface_reading)
         self._attitude = AttitudeIntegrator()
         self._surge = SurgeObserver(cfg.velocity_tau_s, cfg.k_prop_m_per_rad)
         self._enc_diff = [ThreePointDifferentiator() for _ in MOTORS]
