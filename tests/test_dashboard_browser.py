@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import io
 import math
+import os
 import secrets
 import shutil
 import threading
@@ -268,8 +269,8 @@ def test_page_renders_teleop_and_estop_reach_the_bus(
             assert _not_blank(shot)[0]
             out = tmp_path / "dashboard.png"
             out.write_bytes(shot)
-            (ROOT / "docs").mkdir(exist_ok=True)
-            shutil.copyfile(out, ROOT / "docs" / "dashboard.png")
+            if os.environ.get("AUV_UPDATE_SCREENSHOT"):  # keep CI's tree clean
+                shutil.copyfile(out, ROOT / "docs" / "dashboard.png")
 
             # Software WebGL starves the whole page here: a 10 x 100 ms setInterval took
             # 16-21 s with the viser frame drawing, 1.0 s without (GPU browsers do not do
