@@ -19,6 +19,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TextIO
 
 
@@ -184,7 +185,11 @@ def stack_specs(
         ProcessSpec("bridge", "services.bridge", env={"AUV_BRIDGE__PORT": bridge_port}),
         ProcessSpec("sensing", "services.sensing", env=sensing_env),
         ProcessSpec("planner", "services.planner"),
-        ProcessSpec("actuation", "services.actuation"),
+        ProcessSpec(
+            "actuation",
+            "services.actuation",
+            env={"AUV_ACTUATION__ESTOP_STATE_FILE": str(Path(link).parent / "estop.json")},
+        ),
     ]
     if dashboard:
         specs.append(ProcessSpec("dashboard", "dashboard"))

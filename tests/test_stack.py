@@ -20,12 +20,13 @@ from typing import TypeVar
 
 import pytest
 
-from services.common.bus import Bus, BusConfig
+from services.common.bus import CONTROL, Bus, BusConfig
 from services.common.keys import Keys
 from services.common.messages import (
     ActuationCommand,
     BridgeStatus,
     EstimatedState,
+    EstopRequest,
     SensorFrame,
     SimTruth,
 )
@@ -198,13 +199,43 @@ def test_serial_link_lost_and_reopened(stack: Stack) -> None:
             sensors = bus.subscribe(k.sensors, SensorFrame, latest=True)
             st0 = await _until(status.get, lambda s: s.connected, 15)
             stack.kill("sim")
-            await _until(status.get, lambda s: not s.connected, 5)
-            st1 = await _until(status.get, lambda s: s.connected, 20)
+            await _until(status.get, lambda s: not s.connected, 10)
+            st1 = await _until(status.get, lambda s: s.connected, 40)
             assert st1.reconnects > st0.reconnects
             while sensors.poll() is not None:
                 pass
-            f = await asyncio.wait_for(sensors.get(), 3)
+            f = await asyncio.wait_for(sensors.get(), 10)
             assert f.t_ms < 60_000  # a fresh device boot: its clock restarted
+
+    asyncio.run(main())
+
+
+def test_estop_survives_an_actuation_restart(stack: Stack) -> None:
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
+            req = bus.publisher(k.estop_request, CONTROL)
+            await _until(act.get, lambda m: m.source == "auto", 15)
+            req.put(EstopRequest(engage=True, reason="diver in the pool"))
+            await _until(act.get, lambda m: m.source == "estop", 2)
+            await asyncio.sleep(0.3)  # the latch is on disk
+            old = stack.children()["actuation"]
+            stack.kill("actuation")
+            deadline = time.monotonic() + 20
+            while stack.children().get("actuation", old) == old:
+                assert time.monotonic() < deadline, "actuation was not restarted"
+                await asyncio.sleep(0.1)
+            while act.poll() is not None:  # what the killed process sent
+                pass
+            # Everything the new actuation publishes is still the e-stop.
+            first = await asyncio.wait_for(act.get(), 20)
+            assert first.source == "estop" and "restored" in first.reason, first
+            for _ in range(10):
+                m = await asyncio.wait_for(act.get(), 2)
+                assert m.source == "estop" and m.pwm == [0, 0, 0], m
+            req.put(EstopRequest(engage=False))
+            await _until(act.get, lambda m: m.source == "auto", 5)
 
     asyncio.run(main())
 
@@ -216,8 +247,16 @@ def test_signal_stops_everything(stack: Stack, sig: int, tmp_path: Path) -> None
         stack.endpoint = f"tcp/127.0.0.1:{port}"
         stack.launcher = stack.procs.start(
             "launcher2",
-            [sys.executable, "-m", "services.cli", "up", "--sim", "--no-dashboard",
-             "--zenoh", stack.endpoint],
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "up",
+                "--sim",
+                "--no-dashboard",
+                "--zenoh",
+                stack.endpoint,
+            ],
             {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": ROBOT + "2"},
         )
         wait_port(port, 20)

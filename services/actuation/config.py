@@ -55,6 +55,9 @@ class ActuationConfig(Section):
     command convention means (forward thrust, right steer, rise ballast), else -1."""
     calibration_file: Path | None = None
     """Motor calibration (TOML, version 1); None: the uncalibrated default models."""
+    estop_state_file: Path | None = None
+    """Where the latched e-stop is kept so that a restarted actuation stays stopped; None:
+    in memory only. `auv up` puts it in the stack's run folder."""
     estop_republish_s: float = Field(default=0.2, gt=0.0)
     """Period at which the latched e-stop state is re-published."""
 

@@ -14,9 +14,11 @@ The latched e-stop state is re-published every ``estop_republish_s``.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 from services.actuation.arbitration import EstopLatch, SpeedRequest, TeleopLease, arbitrate
@@ -100,6 +102,33 @@ class Actuator:
         return msg
 
 
+def restore_estop(latch: EstopLatch, path: Path | None, now: float) -> None:
+    """Re-engage an e-stop that was latched when this service last stopped or died."""
+    if path is None or not path.exists():
+        return
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        # An unreadable record must not clear a stop: fail safe.
+        saved = {"engaged": True, "source": "actuation", "reason": f"unreadable {path}: {exc}"}
+    if saved.get("engaged"):
+        latch.engage(
+            now,
+            str(saved.get("source", "")),
+            f"{saved.get('reason', '')} (restored after restart)".strip(),
+        )
+        log.warning("estop_restored file=%s reason=%r", path, latch.reason)
+
+
+def save_estop(latch: EstopLatch, path: Path) -> None:
+    """Record the latch atomically (write then rename)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(
+        json.dumps({"engaged": latch.engaged, "source": latch.source, "reason": latch.reason})
+    )
+    tmp.replace(path)
+
+
 def load_models(cfg: RobotConfig) -> dict[str, MotorModel]:
     path = cfg.actuation.calibration_file
     return dict(load_calibration(path)) if path is not None else dict(default_models())
@@ -109,6 +138,8 @@ async def run(cfg: RobotConfig) -> None:
     """Arbitrate and publish motor commands until cancelled."""
     keys = cfg.keys
     act = Actuator(cfg, load_models(cfg))
+    estop_file = cfg.actuation.estop_state_file
+    restore_estop(act.estop, estop_file, _now())
     async with Bus(cfg.bus, keys, "actuation") as bus:
         planner = bus.subscribe(keys.planner_command, PlannerCommand, latest=True)
         states = bus.subscribe(keys.state, EstimatedState, latest=True)
@@ -148,6 +179,9 @@ async def run(cfg: RobotConfig) -> None:
                 if msg.engage
                 else act.estop.clear(now)
             )
+            if changed and estop_file is not None:
+                # Tiny write, but off the loop all the same; ordered by the one writer task.
+                persist.put_nowait(None)
             if changed:
                 log.warning(
                     "estop engaged=%s source=%s reason=%r",
@@ -167,6 +201,14 @@ async def run(cfg: RobotConfig) -> None:
                 wake.clear()
                 out.put(act.decide(_now()))
 
+        persist: asyncio.Queue[None] = asyncio.Queue()
+
+        async def estop_writer() -> None:
+            while True:
+                await persist.get()
+                if estop_file is not None:
+                    await asyncio.to_thread(save_estop, act.estop, estop_file)
+
         async def estop_beacon() -> None:
             while True:
                 publish_estop()
@@ -179,3 +221,4 @@ async def run(cfg: RobotConfig) -> None:
             tg.create_task(pump(estop_req, on_estop), name="estop")
             tg.create_task(control(), name="control")
             tg.create_task(estop_beacon(), name="estop-beacon")
+            tg.create_task(estop_writer(), name="estop-writer")
