@@ -129,9 +129,11 @@ def test_speed_clip_in_every_source() -> None:
 @pytest.mark.parametrize(
     ("depth", "ballast", "want", "reason"),
     [
-        (2.0, -5.0, 0.0, "max depth 2 m: no sink (depth 2.00 m)"),
-        (2.5, -5.0, 0.0, "max depth 2 m: no sink (depth 2.50 m)"),
-        (2.5, 5.0, 5.0, ""),
+        (2.0, -5.0, 10.0, "max depth 2 m: rise (depth 2.00 m)"),
+        (2.5, -5.0, 10.0, "max depth 2 m: rise (depth 2.50 m)"),
+        (2.5, 0.0, 10.0, "max depth 2 m: rise (depth 2.50 m)"),
+        (2.5, 5.0, 10.0, "max depth 2 m: rise (depth 2.50 m)"),
+        (2.5, 15.0, 15.0, ""),
         (1.99, -5.0, -5.0, ""),
         (-0.05, 5.0, 0.0, "min depth 0 m: no rise (depth -0.05 m)"),
         (-0.05, -5.0, -5.0, ""),
@@ -148,7 +150,7 @@ def test_depth_limits(depth: float, ballast: float, want: float, reason: str) ->
 def test_depth_limits_in_teleop_and_unknown_depth() -> None:
     sink = TeleopRequest("op", 5.0, 0.0, -10.0, NOW - 0.01, 0.5)
     r = run(teleop=sink, depth_m=2.1)
-    assert r.source == "teleop" and r.ballast == 0.0 and r.thrust == 5.0
+    assert r.source == "teleop" and r.ballast == 10.0 and r.thrust == 5.0
     # sensing stale: teleop still drives, but cannot sink without a depth
     r = run(teleop=sink, sensing_s=NOW - 5.0)
     assert r.source == "teleop" and r.ballast == 0.0
@@ -211,7 +213,9 @@ def test_outputs_always_within_limits(
         assert r.pwm == (0, 0, 0) and r.source == "estop"
     if depth is None or depth >= 2.0:
         assert r.ballast >= 0.0
-    if r.source in ("failsafe", "estop") or r.reason in ("hold", "manual: no teleop"):
+    if depth is not None and depth >= 2.0 and r.source != "estop" and "stale" not in r.reason:
+        assert r.ballast >= 10.0  # the depth limit makes it rise in every mode
+    elif r.source in ("failsafe", "estop") or r.reason in ("hold", "manual: no teleop"):
         assert r.pwm == (0, 0, 0)
 
 

@@ -13,7 +13,8 @@ monotonic clock (the same clock in every process of one host). Priority, highest
    "failsafe", reason e.g. "planner stale 312 ms" or "sensing: none yet".
 
 Limits hold in every mode: each speed is clipped to +-max_speed; at or below max depth
-the ballast cannot sink further (negative ballast = take water in = sink), above min
+the ballast rises at least at ``depth_limit_rise_rad_s`` (negative ballast = take water
+in = sink), above min
 depth it cannot rise further; with no fresh depth the ballast cannot sink. Then each
 speed, multiplied by its motor's hardware sign, is mapped to a PWM word by the motor
 model. A non-finite requested speed is replaced by 0.
@@ -293,9 +294,11 @@ def arbitrate(
     if b < 0.0 and depth is None:
         speeds[2], limited = 0.0, True
         reasons.append("depth unknown: no sink")
-    elif b < 0.0 and depth is not None and depth >= cfg.max_depth_m:
-        speeds[2], limited = 0.0, True
-        reasons.append(f"max depth {cfg.max_depth_m:g} m: no sink (depth {depth:.2f} m)")
+    elif depth is not None and depth >= cfg.max_depth_m and b < cfg.depth_limit_rise_rad_s:
+        # Refusing to sink is not enough: a heavy robot keeps sinking with the ballast
+        # still. At the limit the ballast pushes water out until the robot is back above.
+        speeds[2], limited = cfg.depth_limit_rise_rad_s, True
+        reasons.append(f"max depth {cfg.max_depth_m:g} m: rise (depth {depth:.2f} m)")
     elif b > 0.0 and depth is not None and depth < cfg.min_depth_m:
         speeds[2], limited = 0.0, True
         reasons.append(f"min depth {cfg.min_depth_m:g} m: no rise (depth {depth:.2f} m)")

@@ -30,7 +30,10 @@ class ActuationConfig(Section):
     """Safety limits and arbitration settings (SPEC section 7)."""
 
     max_depth_m: float = 2.0
-    """At or below this depth the ballast may only rise (no further sinking)."""
+    """At or below this depth the ballast is made to rise (the limit holds in every mode)."""
+    depth_limit_rise_rad_s: float = Field(default=10.0, gt=0.0)
+    """Ballast speed (rad/s, positive = push water out = rise) at least commanded at or
+    below max depth."""
     min_depth_m: float = 0.0
     """Above (shallower than) this depth the ballast may not rise further."""
     max_speed_rad_s: dict[str, float] = Field(
