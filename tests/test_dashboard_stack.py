@@ -169,6 +169,7 @@ def test_operator_controls_the_running_stack(stack: Stack) -> None:
             r = await http.post("/api/estop", json={"reason": "test"}, headers=AUTH)
             assert r.status_code == 200
             await _first(act, "estop", 1.0)
+            await asyncio.sleep(0.2)  # frames from commands published before the e-stop
             while motors.poll() is not None:
                 pass
             r = await http.post("/api/teleop", json=teleop("op", 10, 20.0), headers=AUTH)
