@@ -367,3 +367,55 @@ def test_config_defaults_and_errors() -> None:
         PlannerConfig(mission=MissionSection(escape_front_m=4.8))
     src = PlannerConfig.source_exact()
     assert (src.chain.beta, src.chain.rate_independent, src.mission.escape) == (0.0, False, False)
+
+
+def test_lost_echo_hold_keeps_the_last_echo_for_the_hold_time_only() -> None:
+    """With echo_hold_s, a no-echo right after an echo reads as that echo (to the chain and
+    the escape rules); past the hold time no echo is no echo again. Off by default."""
+    hz = 50
+    held = Mission(PlannerConfig(mission=MissionSection(echo_hold_s=0.3)))
+    plain = Mission(PlannerConfig(mission=MissionSection(escape=False)))
+    ref = MarkovPredictor(beta=0.05, nominal="F")
+    # a side echo at 1.0 m for 1 s, then lost: the held mission's chain sees 1.0 m for 0.3 s
+    for n in range(2 * hz):
+        t = n / hz
+        r = {"R": 1.0 if t < 1.0 else None}
+        out = held.update(r, t)
+        plain.update(r, t)
+        # the last echo comes at t = 0.98 s: held while t - 0.98 <= 0.3
+        ref.step({"R": 1.0 if t - 49 / hz <= 0.3 else None}, dt=1.0 / hz)
+        np.testing.assert_allclose(out.q, ref.q, atol=1e-12)
+    # during the hold the chain keeps moving toward L (e_R drives L) and ends higher
+    assert held.predictor.prob("L") > plain.predictor.prob("L") + 1e-3
+    # a lost echo during an escape neither flips its side nor releases it
+    cfg = PlannerConfig(
+        mission=MissionSection(echo_hold_s=0.3, escape_hold_s=0.0, escape_release_s=0.0)
+    )
+    m = Mission(cfg)
+    assert m.update({"F": 1.0, "L": 1.9, "R": 2.0}, 0.0).nominal == "L"
+    out = m.update({"F": None, "L": None, "R": 2.0}, 0.02)  # two echoes lost
+    assert (out.nominal, out.escape) == ("L", "front_blocked")
+    m2 = Mission(PlannerConfig(mission=MissionSection(escape_hold_s=0.0, escape_release_s=0.0)))
+    m2.update({"F": 1.0, "L": 1.9, "R": 2.0}, 0.0)
+    assert m2.update({"F": None, "L": None, "R": 2.0}, 0.02).escape == ""  # without: released
+
+
+def test_back_off_when_the_way_is_too_close_to_turn() -> None:
+    """escape_back_m: a front escape closer than it backs off (task B) until the front is at
+    escape_back_m + escape_clear_m, then turns toward the freer side."""
+    cfg = PlannerConfig(
+        mission=MissionSection(escape_back_m=0.6, escape_hold_s=0.0, escape_release_s=0.0)
+    )
+    m = Mission(cfg)
+    seq = [(1.5, "R"), (0.5, "B"), (0.7, "B"), (0.85, "B"), (0.95, "R"), (0.8, "R"), (0.5, "B")]
+    got = [m.update({"F": f, "L": 1.0, "R": 3.0}, 0.02 * i).nominal for i, (f, _) in enumerate(seq)]
+    assert got == [n for _, n in seq]
+    # nominal B: the way is the back sonar, backing off means going forward
+    m = Mission(cfg)
+    m.set_nominal("B")
+    assert m.update({"B": 0.4, "L": 3.0, "R": 1.0}, 0.0).nominal == "F"
+    # off by default: a close front only turns
+    m = Mission(PlannerConfig(mission=MissionSection(escape_hold_s=0.0)))
+    assert m.update({"F": 0.3, "L": 1.0, "R": 3.0}, 0.0).nominal == "R"
+    with pytest.raises(ValidationError, match=r"escape_back_m=4\.8"):
+        PlannerConfig(mission=MissionSection(escape_back_m=4.8))

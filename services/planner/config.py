@@ -113,6 +113,16 @@ class MissionSection(Section):
     nominal task U or D (toward the freer vertical side)."""
     escape_vertical_m: float = Field(default=0.3, gt=0.0, allow_inf_nan=False)
     """The bottom (down sonar) or the surface (up sonar) is close below this range (m)."""
+    escape_back_m: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """While a front (back) escape runs and the way is closer than this (m), the escape's
+    task is to back off (B; F for nominal B) instead of turning, until the way is at
+    escape_back_m + escape_clear_m; then the turn resumes. 0 = never back off (a turn with
+    the nose that close can sweep the hull into what the sonar sees)."""
+    echo_hold_s: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
+    """Lost-echo hold (s): a sonar reporting no echo within this time of its last echo
+    reports that echo instead (to the chain and the escape rules). The sonars lose ~2 % of
+    echoes at random; a lost echo read as "free" flips an escape's side or releases it.
+    0 = off (every reading as it comes, the source's behaviour)."""
 
 
 class FuzzySection(Section):
@@ -139,6 +149,7 @@ class PlannerConfig(Section):
         for key, dist in (
             ("mission.escape_front_m", m.escape_front_m),
             ("mission.escape_vertical_m", m.escape_vertical_m),
+            ("mission.escape_back_m", m.escape_back_m),
         ):
             if dist + m.escape_clear_m >= c.max_range:
                 raise ValueError(

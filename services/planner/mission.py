@@ -150,6 +150,11 @@ class Mission:
         self._clear_m = m.escape_clear_m
         self._margin_m = m.escape_side_margin_m
         self._vertical_on = m.escape_vertical
+        self._back_m = m.escape_back_m
+        self._backing = False
+        self._hold_s = m.echo_hold_s
+        # last echo of each sonar: (range m, time s); used only with echo_hold_s > 0
+        self._echo: dict[str, tuple[float, float]] = {}
         self._rate_independent = cfg.chain.rate_independent
         self._dt0 = 1.0 / cfg.rate_hz
         self._max_range = self.predictor.max_range
@@ -233,7 +238,14 @@ class Mission:
                     # a new escape, or the chosen side closed in too: (re)pick with the
                     # side hysteresis, which keeps the side unless the other is freer
                     self._side = self._pick_side(ranges, self._side)
+                if nominal in _WAY and self._back_m > 0.0:
+                    # too close to turn: back off first (hysteresis escape_clear_m)
+                    lim = self._back_m + (self._clear_m if self._backing else 0.0)
+                    self._backing = s < lim
+                    if self._backing:
+                        return ("B" if nominal == "F" else "F"), reason
                 return self._side, reason
+            self._backing = False
         if self._vertical_on and nominal not in _WAY_VERTICAL:
             d, u = self._range(ranges, "D"), self._range(ranges, "U")
             thr = self._vertical_m
@@ -249,6 +261,22 @@ class Mission:
                     )
         return nominal, ""
 
+    def _hold_echoes(self, ranges: Mapping[str, float | None], t: float) -> dict[str, float | None]:
+        """Ranges with lost echoes filled in: a sonar without an echo now (None, NaN or
+        out of [min_range, max_range)) that had one at most echo_hold_s ago reports that
+        one (m)."""
+        out: dict[str, float | None] = {}
+        lo, hi, hold, echo = self._min_range, self._max_range, self._hold_s, self._echo
+        for k in SONARS:
+            s = ranges.get(k)
+            if s is not None and lo <= s < hi:
+                echo[k] = (s, t)
+                out[k] = s
+            else:
+                last = echo.get(k)
+                out[k] = last[0] if last is not None and 0.0 <= t - last[1] <= hold else s
+        return out
+
     def update(self, ranges: Ranges, t_s: float) -> MissionOutput:
         """Run one planner cycle at time ``t_s`` (s) and return the prediction."""
         t = float(t_s)
@@ -259,6 +287,8 @@ class Mission:
             if len(seq) != 6:
                 raise ValueError(f"ranges must have 6 entries (F,B,L,R,D,U), got {len(seq)}")
             ranges = dict(zip(SONARS, seq, strict=True))
+        if self._hold_s > 0.0:
+            ranges = self._hold_echoes(ranges, float(t_s))
         # a clock that steps back counts as no time passing
         dt = self._dt0 if self._last_t is None else max(0.0, t - self._last_t)
         self._last_t = t if self._last_t is None else max(t, self._last_t)
