@@ -419,3 +419,32 @@ def test_back_off_when_the_way_is_too_close_to_turn() -> None:
     assert m.update({"F": 0.3, "L": 1.0, "R": 3.0}, 0.0).nominal == "R"
     with pytest.raises(ValidationError, match=r"escape_back_m=4\.8"):
         PlannerConfig(mission=MissionSection(escape_back_m=4.8))
+
+
+def test_return_phase_lasts_until_return_until_q() -> None:
+    """After an escape the return phase (return_beta) holds until the mission's task has
+    probability return_until_q; then the chain's beta takes over. A higher threshold drains
+    the escape's turn from the second place faster."""
+    hz = 50
+
+    def run(until: float) -> tuple[float, float]:
+        cfg = PlannerConfig(
+            mission=MissionSection(escape_hold_s=0.0, escape_release_s=0.0, return_until_q=until)
+        )
+        m = Mission(cfg)
+        t_end = math.nan
+        for n in range(20 * hz):
+            t = n / hz
+            out = m.update({"F": 1.0 if t < 3.0 else None, "R": 3.0}, t)
+            if t > 3.0 and out.phase == "mission" and math.isnan(t_end):
+                t_end = t
+                assert out.q[1] >= until - 0.01  # checked on the previous q
+        return t_end, float(m.predictor.prob("L"))  # L is freer (no echo): the turn
+
+    t5, r5 = run(0.5)
+    t9, r9 = run(0.9)
+    assert 3.0 < t5 < t9 < 8.0
+    # 3 s later, the turn left in second place is smaller with the higher threshold
+    assert r9 < r5
+    with pytest.raises(ValidationError, match="return_until_q"):
+        MissionSection(return_until_q=1.0)

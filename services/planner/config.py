@@ -107,6 +107,11 @@ class MissionSection(Section):
     a change of nominal task or a return to mode "auto", until that task is most likely
     again (q_nominal >= 0.5); then the chain's beta applies. Without it the turn of an
     escape would go on for ~10 s after the way cleared."""
+    return_until_q: float = Field(default=0.5, gt=0.0, lt=1.0)
+    """The return phase ends when the mission's task has this probability. At 0.5 the
+    escape's turn is still the second most likely task, and the fuzzy rule "forward, left
+    (right) next" keeps steering that way until the chain's small beta has drained it
+    (~10 s): a slow curve toward what the front sonar never saw. Higher ends that sooner."""
     escape_vertical: bool = True
     """Also escape vertically: with nominal D or U and that way blocked, turn toward the
     freer horizontal side; with any other nominal, a close bottom or surface makes the

@@ -26,8 +26,9 @@ Return to mission and blend weights (per time constant T, see services.planner.h
 "escape" phase, ``escape_beta`` (0.5) pulls toward the escape's task, since with the small
 beta the chain's absorbing "backward" state would outweigh the turn for ~10 s; "return"
 phase, after an escape, a change of nominal task or a switch to "auto", ``return_beta``
-(0.5) pulls toward the mission's task until its probability reaches 0.5, so a turn stops
-about a second after the way cleared instead of spinning on for ~13 s.
+(0.5) pulls toward the mission's task until its probability reaches ``return_until_q``
+(0.5), so a turn stops about a second after the way cleared instead of spinning on for
+~13 s (a higher ``return_until_q`` also drains the turn from the second place).
 
 Modes: "auto" is all of the above; "manual" steps the chain toward the mission's nominal
 task for display but never escapes (an operator drives); "hold" reports q = stop without
@@ -145,6 +146,7 @@ class Mission:
         self._escape_on = m.escape
         self._escape_beta = m.escape_beta
         self._return_beta = m.return_beta
+        self._return_until = m.return_until_q
         self._front_m = m.escape_front_m
         self._vertical_m = m.escape_vertical_m
         self._clear_m = m.escape_clear_m
@@ -306,7 +308,7 @@ class Mission:
         else:
             if self._phase == "escape":
                 self._phase = "return"
-            if self._phase == "return" and mp.prob(nominal) >= 0.5:
+            if self._phase == "return" and mp.prob(nominal) >= self._return_until:
                 self._phase = "mission"
             beta = self._return_beta if self._phase == "return" else self._chain_beta
         if nominal != mp.nominal:
