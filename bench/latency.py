@@ -27,7 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -119,6 +121,23 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
         pids[name] = start(name, f"services.{name}", env, logdir)
         procs.append(pids[name])
     lat: list[float] = []
+    stages: dict[str, list[float]] = {"state": [], "planner_command": [], "actuation_command": []}
+
+    def observe(session: zenoh.Session, keys: Keys) -> list[zenoh.Subscriber]:
+        """Where the time goes: when each stage's message reaches an observer, after rx_ns
+        (the observer's own hop, ~a quarter of a relay hop, is included in each)."""
+        subs = []
+        for stage in stages:
+            out = stages[stage]
+
+            def cb(smp: zenoh.Sample, out: list[float] = out) -> None:
+                now = time.monotonic_ns()
+                rx = msgspec.json.decode(smp.payload.to_bytes(), type=_Trace).rx_ns
+                if rx:
+                    out.append((now - rx) * 1e-9)
+
+            subs.append(session.declare_subscriber(getattr(keys, stage), cb))
+        return subs
 
     async def collect() -> dict[str, float]:
         bus_cfg = BusConfig(connect=[endpoint], open_timeout_s=15)
@@ -134,6 +153,8 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
             while sub.poll() is not None:
                 pass
             cpu0 = {n: cpu_s(p.pid) for n, p in pids.items()}
+            assert bus.session is not None
+            observers = observe(bus.session, Keys("bench"))
             t0 = time.monotonic()
             end = t0 + seconds
             while time.monotonic() < end:
@@ -141,13 +162,26 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
                 if m.ref_rx_ns:
                     lat.append((m.tx_ns - m.ref_rx_ns) * 1e-9)
             wall = time.monotonic() - t0
+            for o in observers:
+                o.undeclare()
             return {n: (cpu_s(p.pid) - cpu0[n]) / wall for n, p in pids.items()}
 
     try:
         cpu = asyncio.run(collect())
     finally:
         stop_all(procs)
+    print(
+        "where the time goes (median after the SENSORS frame entered the bridge, as an "
+        "observer sees each stage's message):"
+    )
+    for stage, values in stages.items():
+        if values:
+            print(f"  {stage:20} {stats(values)['p50']:.3f} ms")
     return stats(lat), cpu
+
+
+class _Trace(msgspec.Struct):
+    rx_ns: int = 0
 
 
 RELAY = r"""
@@ -169,8 +203,6 @@ with zenoh.open(c) as s:
 
 
 def bench_raw(seconds: float, logdir: Path) -> dict[str, float]:
-    import zenoh
-
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {
         "AUV_CONFIG": "/dev/null",
@@ -258,8 +290,10 @@ def main() -> None:
     r50, r99 = stack["p50"] / raw["p50"], stack["p99"] / raw["p99"]
     print(f"ratio stack/raw: p50 {r50:.2f}x, p99 {r99:.2f}x")
     print("goal: stack p99 <= 2 ms and <= 1.5x the raw chain")
-    print("CPU per service (share of one core): "
-          + ", ".join(f"{n} {100 * c:.1f}%" for n, c in cpu.items()))
+    print(
+        "CPU per service (share of one core): "
+        + ", ".join(f"{n} {100 * c:.1f}%" for n, c in cpu.items())
+    )
 
 
 if __name__ == "__main__":

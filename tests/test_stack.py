@@ -8,6 +8,7 @@ and checks that nothing is left behind.
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import signal
 import subprocess
@@ -27,10 +28,12 @@ from services.common.messages import (
     BridgeStatus,
     EstimatedState,
     EstopRequest,
+    Prediction,
     SensorFrame,
     SimTruth,
 )
-from tests.conftest import Procs, free_port, wait_port
+from services.sim.world import load_world
+from tests.conftest import ROOT, Procs, free_port, wait_port
 
 pytestmark = pytest.mark.slow
 
@@ -78,7 +81,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     procs = Procs(tmp_path_factory.mktemp("stack"))
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    env = {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": ROBOT}
+    # The robot's own default configuration, as `auv up --sim` runs it.
+    env = {"AUV_CONFIG": str(ROOT / "config" / "auv0.toml"), "AUV_ROBOT__ID": ROBOT}
     launcher = procs.start(
         "launcher",
         [
@@ -119,6 +123,55 @@ async def _until(
         msg = await asyncio.wait_for(sub_get(), left)
         if pred(msg):
             return msg
+
+
+def test_avoids_the_wall_and_resumes_its_mission(stack: Stack) -> None:
+    """The default world has a wall across the lane ahead of the start. Driving forward at
+    it, the robot must turn away without touching anything, then take up its nominal task
+    ("forward") again and keep going."""
+    world = load_world(ROOT / "services" / "sim" / "worlds" / "pool.toml")
+    wall = next(b for b in world.spec.box if b.name == "wall")
+    wall_face = wall.center[0] - wall.size[0] / 2
+
+    async def main() -> None:
+        async with stack.bus() as bus:
+            k = stack.keys
+            truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=8192)
+            preds = bus.subscribe(k.prediction, Prediction, maxsize=8192)
+            escape_at = resumed_at = None
+            closest = math.inf
+            path, last = 0.0, None
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 60 and resumed_at is None:
+                t = await asyncio.wait_for(truth.get(), 5)
+                assert not t.contact, f"hull contact at {t.position_m} (t={t.t_s:.1f} s)"
+                if abs(t.position_m[1]) < wall.size[1] / 2:
+                    closest = min(closest, wall_face - t.position_m[0])
+                if last is not None:
+                    path += math.dist(last, t.position_m)
+                last = t.position_m
+                while (p := preds.poll()) is not None:
+                    if escape_at is None and p.escape == "front_blocked":
+                        escape_at = time.monotonic()
+                        print(f"escape toward {p.nominal} at {t.position_m}")
+                    elif escape_at is not None and p.escape == "" and p.most == "F":
+                        resumed_at = time.monotonic()
+            assert escape_at is not None, "the wall never triggered an avoidance manoeuvre"
+            assert resumed_at is not None, "the robot never took up 'forward' again"
+            print(
+                f"resumed {resumed_at - escape_at:.1f} s after the escape; closest approach "
+                f"to the wall {closest:.2f} m; path {path:.1f} m"
+            )
+            assert closest > 0.3  # hull radius 0.1 m + sonar mount: it kept its distance
+            # ... and it keeps going afterwards.
+            p0 = last
+            await asyncio.sleep(5.0)
+            while (t := truth.poll()) is not None:
+                assert not t.contact, f"hull contact at {t.position_m}"
+                last = t.position_m
+            assert p0 is not None and last is not None and math.dist(p0, last) > 0.2
+
+    asyncio.run(main())
 
 
 def test_stack_comes_up_and_drives(stack: Stack) -> None:
@@ -207,7 +260,15 @@ def test_serial_link_lost_and_reopened(stack: Stack) -> None:
             f = await asyncio.wait_for(sensors.get(), 10)
             assert f.t_ms < 60_000  # a fresh device boot: its clock restarted
 
-    asyncio.run(main())
+    try:
+        asyncio.run(main())
+    except (AssertionError, TimeoutError) as exc:
+        tail = [
+            ln
+            for ln in stack.procs.log("launcher").splitlines()
+            if ln.startswith(("bridge", "sim", "auv"))
+        ][-40:]
+        raise AssertionError(f"{exc!r}; launcher log:\n" + "\n".join(tail)) from exc
 
 
 def test_estop_survives_an_actuation_restart(stack: Stack) -> None:

@@ -1,9 +1,10 @@
 """The actuation service: arbitration, limits and the motor model between the planner
 (and the operator) and the bridge.
 
-It wakes on every planner command, teleop message and e-stop request, on every change of
-the upstream services' liveliness (a killed planner's token vanishes within milliseconds:
-neutral at once), and at least every ``TICK_S`` otherwise, so staleness is noticed on time
+It publishes on every planner command (on Zenoh's thread, the pipeline's hot path), teleop
+message and e-stop request, on every change of the upstream services' liveliness (a
+killed planner's token vanishes within milliseconds: neutral at once), and at least every
+``TICK_S`` otherwise, so staleness is noticed on time
 even when nothing arrives (a hung planner means neutral within ``planner_stale_s`` +
 ``TICK_S``). Every decision is made by
 :func:`~services.actuation.arbitration.arbitrate` (pure); what it returns is exactly what
@@ -16,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -135,22 +137,41 @@ def load_models(cfg: RobotConfig) -> dict[str, MotorModel]:
 
 
 async def run(cfg: RobotConfig) -> None:
-    """Arbitrate and publish motor commands until cancelled."""
+    """Arbitrate and publish motor commands until cancelled.
+
+    The planner's commands are arbitrated and published where they arrive, on Zenoh's
+    thread (the control pipeline's hot path, :meth:`Bus.on_message`); everything else
+    (teleop, e-stop, liveliness, the staleness tick) runs on the event loop. One lock
+    guards the arbiter's state between the two.
+    """
     keys = cfg.keys
     act = Actuator(cfg, load_models(cfg))
+    lock = threading.Lock()
     estop_file = cfg.actuation.estop_state_file
     restore_estop(act.estop, estop_file, _now())
     async with Bus(cfg.bus, keys, "actuation") as bus:
-        planner = bus.subscribe(keys.planner_command, PlannerCommand, latest=True)
-        states = bus.subscribe(keys.state, EstimatedState, latest=True)
-        teleop = bus.subscribe(keys.teleop, TeleopCommand, maxsize=32)
-        estop_req = bus.subscribe(keys.estop_request, EstopRequest, maxsize=32)
         out = bus.publisher(keys.actuation_command, CONTROL)
         estop_out = bus.publisher(keys.estop, CONTROL)
         wake = asyncio.Event()
+        last_publish = [0.0]
+
+        def publish(now: float) -> None:  # with the lock held
+            out.put(act.decide(now))
+            last_publish[0] = now
+
+        def on_planner(msg: PlannerCommand) -> None:  # Zenoh's thread, lock held
+            now = _now()
+            act.on_planner(msg, now)
+            publish(now)
+
+        bus.on_message(keys.planner_command, PlannerCommand, on_planner, lock=lock)
+        bus.on_message(keys.state, EstimatedState, lambda m: act.on_state(m, _now()), lock=lock)
+        teleop = bus.subscribe(keys.teleop, TeleopCommand, maxsize=32)
+        estop_req = bus.subscribe(keys.estop_request, EstopRequest, maxsize=32)
 
         def on_health(service: str, alive: bool) -> None:
-            act.on_health(service, alive)
+            with lock:
+                act.on_health(service, alive)
             if not alive:
                 log.warning("upstream_down service=%s", service)
             wake.set()
@@ -158,15 +179,15 @@ async def run(cfg: RobotConfig) -> None:
         bus.watch_health(on_health)
 
         def publish_estop() -> None:
-            estop_out.put(act.estop.to_message())
+            with lock:
+                msg = act.estop.to_message()
+            estop_out.put(msg)
 
-        async def pump(
-            sub: Subscription[M], handle: Callable[[M, float], None], wakes: bool = True
-        ) -> None:
+        async def pump(sub: Subscription[M], handle: Callable[[M, float], None]) -> None:
             async for msg in sub:
-                handle(msg, _now())
-                if wakes:
-                    wake.set()
+                with lock:
+                    handle(msg, _now())
+                wake.set()
 
         def on_teleop(msg: TeleopCommand, now: float) -> None:
             res = act.lease.handle(msg, now)
@@ -189,17 +210,25 @@ async def run(cfg: RobotConfig) -> None:
                     msg.source,
                     msg.reason,
                 )
-            publish_estop()
 
         async def control() -> None:
+            """Publish at once on operator input and liveliness changes, and at least
+            every TICK_S, so a silent planner turns into neutral on time."""
             while True:
+                woken = False
                 try:
                     async with asyncio.timeout(TICK_S):
                         await wake.wait()
+                        woken = True
                 except TimeoutError:
                     pass
                 wake.clear()
-                out.put(act.decide(_now()))
+                now = _now()
+                with lock:
+                    if woken or now - last_publish[0] >= TICK_S:
+                        publish(now)
+                if woken:
+                    publish_estop()
 
         persist: asyncio.Queue[None] = asyncio.Queue()
 
@@ -207,7 +236,11 @@ async def run(cfg: RobotConfig) -> None:
             while True:
                 await persist.get()
                 if estop_file is not None:
-                    await asyncio.to_thread(save_estop, act.estop, estop_file)
+                    with lock:
+                        snapshot = EstopLatch()
+                        snapshot.engaged = act.estop.engaged
+                        snapshot.source, snapshot.reason = act.estop.source, act.estop.reason
+                    await asyncio.to_thread(save_estop, snapshot, estop_file)
 
         async def estop_beacon() -> None:
             while True:
@@ -215,8 +248,6 @@ async def run(cfg: RobotConfig) -> None:
                 await asyncio.sleep(cfg.actuation.estop_republish_s)
 
         async with asyncio.TaskGroup() as tg:
-            tg.create_task(pump(planner, act.on_planner), name="planner")
-            tg.create_task(pump(states, act.on_state, wakes=False), name="state")
             tg.create_task(pump(teleop, on_teleop), name="teleop")
             tg.create_task(pump(estop_req, on_estop), name="estop")
             tg.create_task(control(), name="control")

@@ -152,9 +152,16 @@ class Bridge:
                     self.last_tx_s = now
 
     async def report(self, status: Publisher) -> None:
+        """Publish the link state every status period, and at once when it goes up or
+        down (checked every 50 ms: a reconnect can take less than one period)."""
+        period = self.cfg.bridge.status_period_s
+        last_sent, was = 0.0, self.link.connected
         while True:
-            await asyncio.sleep(self.cfg.bridge.status_period_s)
-            status.put(self.status_message())
+            await asyncio.sleep(0.05)
+            now, up = time.monotonic(), self.link.connected
+            if up != was or now - last_sent >= period:
+                status.put(self.status_message())
+                last_sent, was = now, up
 
 
 async def run(cfg: RobotConfig) -> None:

@@ -4,7 +4,10 @@
   router by default, multicast scouting off (it does not work in containers or sandboxes).
 - Zenoh runs subscriber callbacks on its own threads. A callback here does exactly one
   thing: ``loop.call_soon_threadsafe(...)`` to hand the raw sample to the asyncio loop,
-  where it lands in a bounded FIFO or a keep-latest slot (:class:`Subscription`).
+  where it lands in a bounded FIFO or a keep-latest slot (:class:`Subscription`). The one
+  exception is the control pipeline's hot path (:meth:`Bus.on_message`): a microsecond,
+  non-blocking handler run on Zenoh's thread under a lock, because the hand-off costs
+  more than the hop's whole computation.
 - QoS is chosen per stream, on purpose (:data:`CONTROL` and :data:`TELEMETRY`): motor
   commands, heartbeats and e-stop go at a higher priority with congestion control BLOCK
   (they must arrive, and telemetry can never delay them); high-rate telemetry goes at
@@ -21,6 +24,7 @@ import collections
 import contextlib
 import json
 import logging
+import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -186,6 +190,15 @@ class Subscription(Generic[M]):
             yield await self.get()
 
 
+@dataclass(slots=True)
+class DirectStats:
+    """Counters of a handler run on Zenoh's thread (:meth:`Bus.on_message`)."""
+
+    received: int = 0
+    bad: int = 0
+    errors: int = 0
+
+
 class Publisher:
     """A declared publisher with fixed QoS that puts typed messages as JSON."""
 
@@ -290,6 +303,47 @@ class Bus:
         sub._zsub = zsub
         self._entities.append(zsub)
         return sub
+
+    def on_message(
+        self,
+        key: str,
+        kind: type[M],
+        handler: Callable[[M], None],
+        *,
+        lock: threading.Lock | None = None,
+    ) -> DirectStats:
+        """Run ``handler(msg)`` on Zenoh's own thread for every sample of ``key``.
+
+        For the control pipeline only (sensing, planner, actuation's planner input): the
+        hand-off of a sample from Zenoh's thread into asyncio costs 0.1-0.4 ms per hop on
+        this class of machine, more than all the computing of a hop, and the pipeline has
+        four hops. So these handlers run where the sample arrives. The rules: the handler
+        is short (microseconds), never blocks and never awaits; it may publish (zenoh's
+        ``put`` is thread-safe); whatever state it shares with the event loop is guarded
+        by ``lock``, which the loop side takes too. Undecodable samples and handler
+        errors are counted and logged, never raised into Zenoh.
+        """
+        stats = DirectStats()
+        guard = lock if lock is not None else threading.Lock()
+        dec = msgspec.json.Decoder(kind)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                msg = dec.decode(sample.payload.to_bytes())
+            except msgspec.DecodeError as exc:
+                stats.bad += 1
+                log.warning("bad_message key=%s kind=%s error=%s", key, kind.__name__, exc)
+                return
+            stats.received += 1
+            try:
+                with guard:
+                    handler(msg)
+            except Exception:
+                stats.errors += 1
+                log.exception("handler_failed key=%s", key)
+
+        self._entities.append(self._require().declare_subscriber(key, on_sample))
+        return stats
 
     def watch_health(self, on_change: Callable[[str, bool], None]) -> None:
         """Call ``on_change(service, alive)`` on the loop for every liveliness change."""

@@ -8,8 +8,8 @@ so telemetry never delays the control path. Nominal task and mode are set over t
 
 from __future__ import annotations
 
-import asyncio
 import logging
+import threading
 from typing import cast
 
 from services.common.bus import PIPELINE, Bus, Subscription
@@ -57,13 +57,16 @@ def plan(
     return cmd, pred
 
 
-async def _mission_requests(mission: Mission, reqs: Subscription[MissionRequest]) -> None:
+async def _mission_requests(
+    mission: Mission, reqs: Subscription[MissionRequest], lock: threading.Lock
+) -> None:
     async for req in reqs:
         try:
-            if req.mode is not None:
-                mission.set_mode(req.mode)
-            if req.nominal is not None:
-                mission.set_nominal(req.nominal)
+            with lock:
+                if req.mode is not None:
+                    mission.set_mode(req.mode)
+                if req.nominal is not None:
+                    mission.set_nominal(req.nominal)
         except ValueError as exc:
             log.warning("mission_rejected error=%s", exc)
             continue
@@ -71,22 +74,25 @@ async def _mission_requests(mission: Mission, reqs: Subscription[MissionRequest]
 
 
 async def run(cfg: RobotConfig) -> None:
-    """Plan on every estimated state until cancelled."""
+    """Plan on every estimated state until cancelled.
+
+    The cycle runs where the state arrives, on Zenoh's thread (microseconds of pure
+    work; the hand-off into asyncio would cost more), under a lock it shares with the
+    mission requests handled on the event loop.
+    """
     keys = cfg.keys
     mission = Mission.from_config(cfg.planner)
     fuzzy = FuzzyController.from_config(cfg.planner.fuzzy)
+    lock = threading.Lock()
     async with Bus(cfg.bus, keys, "planner") as bus:
-        states = bus.subscribe(keys.state, EstimatedState, latest=True)
-        reqs = bus.subscribe(keys.mission, MissionRequest)
         cmd_pub = bus.publisher(keys.planner_command, PIPELINE)
         pred_pub = bus.publisher(keys.prediction, PIPELINE)
 
-        async def control() -> None:
-            async for st in states:
-                cmd, pred = plan(mission, fuzzy, st)
-                cmd_pub.put(cmd)
-                pred_pub.put(pred)
+        def on_state(st: EstimatedState) -> None:
+            cmd, pred = plan(mission, fuzzy, st)
+            cmd_pub.put(cmd)
+            pred_pub.put(pred)
 
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(control(), name="control")
-            tg.create_task(_mission_requests(mission, reqs), name="mission")
+        bus.on_message(keys.state, EstimatedState, on_state, lock=lock)
+        reqs = bus.subscribe(keys.mission, MissionRequest)
+        await _mission_requests(mission, reqs, lock)
