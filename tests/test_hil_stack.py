@@ -46,15 +46,16 @@ from services.sim.hil_runner import pwm_to_speed
 from services.sim.physics import Plant, State, rotation
 from services.sim.sensors import SensorModel
 from services.sim.world import load_world
-from tests.conftest import Procs, free_port, wait_port
+from tests.conftest import ROOT, Procs, free_port, wait_port
 from tests.test_firmware_hil import require_simulator
 
 pytestmark = pytest.mark.slow
 
 NO_ECHO = 65535
 WALL = "wall"
-TRIAL_S = 110.0
-"""Time given to pass the wall: the lane to it is 4 m at up to 0.28 m/s."""
+TRIAL_S = 50.0
+"""Simulated time watched: the lane to the wall is 4 m at up to 0.28 m/s, the avoidance
+manoeuvre starts 2 m before it (~12 s in) and is over well before 50 s."""
 
 
 # ---------------------------------------------------------------------------- the stack
@@ -126,7 +127,8 @@ def run_stack(procs: Procs, robot: str, hil: bool) -> Iterator[Stack]:
     launcher = procs.start(
         f"launcher-{robot}",
         [*args, "--zenoh", endpoint],
-        {"AUV_CONFIG": "/dev/null", "AUV_ROBOT__ID": robot},
+        # The robot's default configuration (its tuned planner), as `auv up` runs it.
+        {"AUV_CONFIG": str(ROOT / "config" / "auv0.toml"), "AUV_ROBOT__ID": robot},
     )
     stack = Stack(launcher, endpoint, Keys(robot), procs)
     try:
