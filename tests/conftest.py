@@ -6,6 +6,7 @@ group at teardown; a test that leaves a child behind fails.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import os
@@ -18,6 +19,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 import pytest
+
+from services.common.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,6 +39,16 @@ def wait_port(port: int, timeout: float = 15.0) -> None:
             return
         time.sleep(0.05)
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+async def wait_health(bus: Bus, names: set[str], within_s: float) -> None:
+    """Wait until every service in ``names`` holds its liveliness token."""
+    alive: set[str] = set()
+    bus.watch_health(lambda n, up: alive.add(n) if up else alive.discard(n))
+    deadline = time.monotonic() + within_s
+    while not names <= alive:
+        assert time.monotonic() < deadline, f"not alive after {within_s} s: {names - alive}"
+        await asyncio.sleep(0.05)
 
 
 def bus_env(endpoint: str) -> dict[str, str]:

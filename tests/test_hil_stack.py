@@ -46,7 +46,7 @@ from services.sim.hil_runner import pwm_to_speed
 from services.sim.physics import Plant, State, rotation
 from services.sim.sensors import SensorModel
 from services.sim.world import load_world
-from tests.conftest import ROOT, Procs, free_port, wait_port
+from tests.conftest import ROOT, Procs, free_port, wait_health, wait_port
 from tests.test_firmware_hil import require_simulator
 
 pytestmark = pytest.mark.slow
@@ -150,15 +150,6 @@ def hil_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             yield stack
     finally:
         procs.close()
-
-
-async def wait_health(bus: Bus, names: set[str], within_s: float) -> None:
-    alive: set[str] = set()
-    bus.watch_health(lambda n, up: alive.add(n) if up else alive.discard(n))
-    deadline = time.monotonic() + within_s
-    while not names <= alive:
-        assert time.monotonic() < deadline, f"not alive after {within_s} s: {names - alive}"
-        await asyncio.sleep(0.05)
 
 
 SERVICES = {"sim", "bridge", "sensing", "planner", "actuation"}

@@ -33,7 +33,7 @@ from services.common.messages import (
     SimTruth,
 )
 from services.sim.world import load_world
-from tests.conftest import ROOT, Procs, free_port, wait_port
+from tests.conftest import ROOT, Procs, free_port, wait_health, wait_port
 
 pytestmark = pytest.mark.slow
 
@@ -104,15 +104,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         procs.close()
 
 
-async def _wait_health(bus: Bus, names: set[str], within_s: float) -> None:
-    alive: set[str] = set()
-    bus.watch_health(lambda n, up: alive.add(n) if up else alive.discard(n))
-    deadline = time.monotonic() + within_s
-    while not names <= alive:
-        assert time.monotonic() < deadline, f"not alive after {within_s} s: {names - alive}"
-        await asyncio.sleep(0.05)
-
-
 async def _until(
     sub_get: Callable[[], Awaitable[M]], pred: Callable[[M], bool], within_s: float
 ) -> M:
@@ -178,7 +169,7 @@ def test_stack_comes_up_and_drives(stack: Stack) -> None:
     async def main() -> None:
         async with stack.bus() as bus:
             k = stack.keys
-            await _wait_health(bus, {"sim", "bridge", "sensing", "planner", "actuation"}, 30)
+            await wait_health(bus, {"sim", "bridge", "sensing", "planner", "actuation"}, 30)
             act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=256)
             truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=256)
             status = bus.subscribe(k.bridge_status, BridgeStatus, latest=True)
