@@ -187,7 +187,10 @@ def wait_for(pred: Callable[[], Any], timeout_s: float, what: str) -> Any:
 @pytest.fixture(scope="module")
 def browser_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str, Feeder]]:
     if not Path(CHROMIUM).exists():
-        pytest.skip("Debian's chromium is not installed")
+        if os.geteuid() == 0:  # scripts/setup.sh installs it as root: its absence is a bug
+            pytest.fail("Debian's chromium is not installed: run scripts/setup.sh")
+        pytest.skip("!!! SKIPPED, NOT ROOT: Debian's chromium is not installed and "
+                    "scripts/setup.sh cannot install it without root")
     procs = Procs(tmp_path_factory.mktemp("dashboard-browser"))
     feeder: Feeder | None = None
     try:

@@ -178,7 +178,10 @@ def cases(n: int, seed: int) -> list[tuple[list[float], dict[str, float]]]:
 
 @pytest.fixture(scope="module")
 def skfuzzy() -> Any:
-    return pytest.importorskip("skfuzzy")
+    # A dev dependency (pyproject): a missing peer is a broken set-up, not a skip.
+    import skfuzzy
+
+    return skfuzzy
 
 
 def test_set_shapes_are_skfuzzys(skfuzzy: Any) -> None:
