@@ -19,12 +19,12 @@ import time
 
 from services.config import RobotConfig
 from services.sim.batch import PlannerController, run_course
-from services.sim.evaluate import tuned_planner_config
+from services.sim.evaluate import robot_config
 from services.sim.world import generate_course
 
 
 def _cfg(rate_hz: float) -> RobotConfig:
-    cfg = RobotConfig()
+    cfg = robot_config()  # config/auv0.toml: the robot's default (tuned) settings
     dev = cfg.sim.device.model_copy(update={"physics_rate_hz": rate_hz})
     return cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"device": dev})})
 
@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=120.0)
     args = ap.parse_args()
     world = generate_course(args.seed)
-    planner = tuned_planner_config()
+    planner = robot_config().planner
     for rate in (200.0, 50.0):
         cfg = _cfg(rate)
         best_wall, best_cpu = float("inf"), float("inf")

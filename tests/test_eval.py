@@ -19,9 +19,11 @@ from services.sim.baselines import ReactiveController, source_chain
 from services.sim.batch import SURFACE, LazyRanges, PlannerController, run_course
 from services.sim.config import SensorConfig
 from services.sim.evaluate import (
+    CONTROLLERS,
     CourseSpec,
     course_metrics,
     evaluate,
+    robot_config,
     summarize,
     tuned_planner_config,
     write_report,
@@ -169,10 +171,25 @@ def test_report_and_summary(tmp_path: Path) -> None:
         assert (tmp_path / "rep" / f).stat().st_size > 1000
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_tuned_planner_succeeds_on_fixed_courses(seed: int) -> None:
-    r = run_course(generate_course(seed), PlannerController(tuned_planner_config()), seed=seed)
+    """The robot's default configuration (config/auv0.toml: planner, sensing, actuation and
+    simulator settings) on a handful of fixed courses."""
+    cfg = robot_config()
+    assert cfg.planner == tuned_planner_config()
+    r = run_course(generate_course(seed), PlannerController(cfg.planner), cfg, seed=seed)
     m = course_metrics(r)
     assert m.success, m.failure
     assert m.min_clearance_m > 0.05
     assert m.path_m >= 8.0
+
+
+def test_tuned_controller_reads_the_robot_configuration() -> None:
+    """`auv eval`'s "tuned" is the configuration's [planner]; "planner" the built-in
+    defaults; the tuned settings differ from the defaults (docs/evaluation.md)."""
+    cfg = robot_config()
+    tuned = CONTROLLERS["tuned"](cfg.planner)
+    plain = CONTROLLERS["planner"](cfg.planner)
+    assert isinstance(tuned, PlannerController) and isinstance(plain, PlannerController)
+    assert tuned.mission.config == cfg.planner != PlannerConfig()
+    assert plain.mission.config == PlannerConfig()

@@ -5,10 +5,12 @@ batch simulator (services/sim/batch.py: the services' own estimator, planner and
 arbitration code), prints a table and writes a report folder. Courses are world files
 (docs/simulator.md), given as files or generated from seeds (:func:`generate_course`).
 
-Controllers (:data:`CONTROLLERS`): ``planner`` (the planner with the configuration's
-``[planner]`` section: the defaults, or ``config/tuned.toml``), ``tuned`` (the planner with
-the tuned settings of ``config/tuned.toml``), ``reactive`` and ``source`` (the baselines of
-services/sim/baselines.py).
+Controllers (:data:`CONTROLLERS`): ``tuned`` (the planner with the robot configuration's
+``[planner]`` section: ``--config``, by default ``config/auv0.toml``, the robot's default
+file, which holds the tuned settings), ``planner`` (the planner with the code's built-in
+defaults, untuned), ``reactive`` and ``source`` (the baselines of services/sim/baselines.py).
+The robot configuration also gives the sensing, actuation and simulator settings of every
+run.
 
 Metrics of one run (:func:`course_metrics`; t in s, lengths in m):
 
@@ -58,7 +60,7 @@ from services.sim.world import World, generate_course, load_world
 
 __all__ = [
     "CONTROLLERS",
-    "TUNED_CONFIG",
+    "ROBOT_CONFIG",
     "CourseMetrics",
     "CourseSpec",
     "Summary",
@@ -76,13 +78,19 @@ MANOEUVRE_MIN_S = 0.5
 TRACK_STEP = 10
 """Keep every TRACK_STEP-th frame of a run's track for the report (5 Hz at 50 Hz)."""
 
-TUNED_CONFIG = Path(__file__).resolve().parents[2] / "config" / "tuned.toml"
-"""The tuned planner settings (a robot configuration file with a [planner] section)."""
+ROBOT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "auv0.toml"
+"""The robot's default configuration file (``auv up`` loads it); it holds the tuned
+planner settings."""
 
 
-def tuned_planner_config(path: Path = TUNED_CONFIG) -> PlannerConfig:
-    """The planner section of the tuned configuration file."""
-    return load_config(path, env={}).planner
+def robot_config(path: Path = ROBOT_CONFIG) -> RobotConfig:
+    """The robot configuration in ``path`` (no environment overrides)."""
+    return load_config(path, env={})
+
+
+def tuned_planner_config(path: Path = ROBOT_CONFIG) -> PlannerConfig:
+    """The planner section of the robot configuration (the tuned settings)."""
+    return robot_config(path).planner
 
 
 # ------------------------------------------------------------------------ courses
@@ -204,12 +212,12 @@ def course_metrics(r: RunResult, nominal: str = "F") -> CourseMetrics:
 ControllerBuilder = Callable[[PlannerConfig], Controller]
 
 CONTROLLERS: dict[str, ControllerBuilder] = {
-    "planner": lambda p: PlannerController(p, "planner"),
-    "tuned": lambda p: PlannerController(tuned_planner_config(), "tuned"),
+    "tuned": lambda p: PlannerController(p, "tuned"),
+    "planner": lambda p: PlannerController(PlannerConfig(), "planner"),
     "reactive": lambda p: ReactiveController(),
     "source": lambda p: source_chain("source"),
 }
-"""Controller builders by name; each gets the configuration's planner section."""
+"""Controller builders by name; each gets the robot configuration's planner section."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -491,17 +499,20 @@ def _draw_world(ax: Any, w: World) -> None:
 
 
 # ------------------------------------------------------------------------- tuning
-TUNE_BASE: dict[str, Any] = {"chain": {"lam": {"D": 0.01, "U": 0.01}}}
-"""Settings every tuning candidate shares (the planner section of config/tuned.toml's
-first version: the pool's bottom and surface must not drive the chain)."""
+TUNE_BASE: dict[str, Any] = {
+    "chain": {"lam": {"D": 0.01, "U": 0.01}},
+    "mission": {"echo_hold_s": 0.3},
+}
+"""Settings every tuning candidate shares: the bottom and surface must not drive the chain
+(lambda_D = lambda_U = 0.01/m) and lost echoes are held for 0.3 s (docs/evaluation.md)."""
 
 TUNE_GRID: dict[str, tuple[float, ...]] = {
-    "chain.T": (1.0, 0.5),
-    "chain.lam_horizontal": (1.0, 0.7),
-    "mission.escape_front_m": (2.0, 2.5),
+    "mission.escape_back_m": (0.0, 0.6),
+    "mission.return_until_q": (0.5, 0.9),
+    "mission.escape_vertical_m": (0.3, 0.45),
 }
-"""The small search space of ``auv eval --tune`` (every combination is tried);
-``chain.lam_horizontal`` sets lambda of F, B, L, R (1/m)."""
+"""The search space of ``auv eval --tune`` (every combination is tried, ranked by
+:func:`rank`); ``chain.lam_horizontal`` would set lambda of F, B, L, R (1/m)."""
 
 
 def tune_candidates() -> list[tuple[str, dict[str, Any]]]:
@@ -549,7 +560,12 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         default="tuned,reactive,source",
         help=f"comma-separated, of {','.join(CONTROLLERS)}",
     )
-    ev.add_argument("--config", type=Path, default=None, help="robot configuration TOML")
+    ev.add_argument(
+        "--config",
+        type=Path,
+        default=ROBOT_CONFIG,
+        help="robot configuration TOML (default: config/auv0.toml, the tuned settings)",
+    )
     ev.add_argument("--out", type=Path, default=None, help="report folder")
     ev.add_argument(
         "--tune",
@@ -566,8 +582,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
     console = Console()
+    if not console.is_terminal:  # a log file: wide enough for the table
+        console = Console(width=200)
     try:
-        cfg = load_config(args.config) if args.config else RobotConfig()
+        cfg = load_config(args.config)
     except ConfigError as exc:
         print(f"auv eval: configuration error:\n{exc}", file=sys.stderr)
         return 2
@@ -605,7 +623,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         console.print(table(sums))
         import tomli_w
 
-        console.print("best settings (config/tuned.toml):")
+        console.print("best settings (the [planner] of config/auv0.toml):", markup=False)
         console.print(tomli_w.dumps({"planner": best}), markup=False)
     else:
         console.print(table(sums))
