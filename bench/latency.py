@@ -157,9 +157,13 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
             observers = observe(bus.session, Keys("bench"))
             t0 = time.monotonic()
             end = t0 + seconds
+            seen: set[int] = set()
             while time.monotonic() < end:
                 m = await asyncio.wait_for(sub.get(), 5)
-                if m.ref_rx_ns:
+                # The first MOTORS frame derived from each SENSORS frame (later ones are
+                # re-sends of the same decision, e.g. heartbeats, not new derivations).
+                if m.ref_rx_ns and m.ref_rx_ns not in seen:
+                    seen.add(m.ref_rx_ns)
                     lat.append((m.tx_ns - m.ref_rx_ns) * 1e-9)
             wall = time.monotonic() - t0
             for o in observers:
@@ -171,12 +175,13 @@ def bench_stack(seconds: float, logdir: Path) -> tuple[dict[str, float], dict[st
     finally:
         stop_all(procs)
     print(
-        "where the time goes (median after the SENSORS frame entered the bridge, as an "
-        "observer sees each stage's message):"
+        "where the time goes (after the SENSORS frame entered the bridge, as an observer "
+        "sees each stage's message), p50 / p99 ms:"
     )
     for stage, values in stages.items():
         if values:
-            print(f"  {stage:20} {stats(values)['p50']:.3f} ms")
+            st = stats(values)
+            print(f"  {stage:20} {st['p50']:.3f} / {st['p99']:.3f}")
     return stats(lat), cpu
 
 

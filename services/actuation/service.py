@@ -41,7 +41,8 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", EstimatedState, PlannerCommand, TeleopCommand, EstopRequest)
 
 TICK_S = 0.02
-"""Longest time between two published commands (s)."""
+"""Period of the staleness check (s); without planner commands actuation publishes at
+least every ``2 * TICK_S``."""
 
 
 def _now() -> float:
@@ -225,7 +226,9 @@ async def run(cfg: RobotConfig) -> None:
                 wake.clear()
                 now = _now()
                 with lock:
-                    if woken or now - last_publish[0] >= TICK_S:
+                    # Two periods: at 50 Hz the planner's own commands come every 20 ms;
+                    # a tick between them would re-send a decision with an old trace.
+                    if woken or now - last_publish[0] >= 2 * TICK_S:
                         publish(now)
                 if woken:
                     publish_estop()
