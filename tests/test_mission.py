@@ -448,3 +448,86 @@ def test_return_phase_lasts_until_return_until_q() -> None:
     assert r9 < r5
     with pytest.raises(ValidationError, match="return_until_q"):
         MissionSection(return_until_q=1.0)
+
+
+def _memory_mission(**kw: object) -> Mission:
+    ms = MissionSection.model_validate(
+        {"memory": True, "escape_hold_s": 0.0, "escape_release_s": 0.0, **kw}
+    )
+    return Mission(PlannerConfig(mission=ms))
+
+
+def test_memory_carries_points_by_dead_reckoning_and_forgets_them() -> None:
+    """A remembered echo moves in the body frame as p' = R(-psi) (p - (v dt, 0)): 1 s at
+    0.2 m/s forward moves it 0.2 m aft; 1 s turning left at 0.5 rad/s rotates it by -0.5
+    rad. It is dropped memory_s after it was seen. Off by default."""
+    assert MissionSection().memory is False
+    m = _memory_mission(memory_s=2.0)
+    m.update({"L": 0.25, "F": 3.0}, 0.0)  # one echo: (0, 0.10 + 0.25)
+    for n in range(1, 51):
+        m.update({"F": 3.0}, 0.02 * n, surge_m_s=0.2)
+    assert m._mx.tolist() == pytest.approx([-0.2], abs=1e-12)
+    assert m._my.tolist() == pytest.approx([0.35], abs=1e-12)
+    for n in range(51, 101):
+        m.update({"F": 3.0}, 0.02 * n, yaw_rate_rad_s=0.5)
+    c, s = math.cos(0.5), math.sin(0.5)
+    assert m._mx.tolist() == pytest.approx([c * -0.2 + s * 0.35], abs=1e-12)
+    assert m._my.tolist() == pytest.approx([c * 0.35 + s * 0.2], abs=1e-12)
+    m.update({"F": 3.0}, 2.0)
+    assert m._mx.size == 1
+    m.update({"F": 3.0}, 2.02)
+    assert m._mx.size == 0  # older than memory_s
+    # echoes beyond memory_range_m are not remembered
+    m.update({"L": 1.2, "R": 0.9, "F": 0.5}, 2.04)
+    assert sorted(m._my.tolist()) == pytest.approx([-1.0, 0.0], abs=1e-12)
+
+
+def test_pillar_passed_on_the_turning_side_is_remembered_and_keeps_the_escape() -> None:
+    """Going forward at 0.2 m/s, the left sonar sees a pillar 0.2 m off the side for one
+    frame (t = 0.2 s); 0.5 s later it is 0.1 m behind the beam, in no cone, when the front
+    blocks and the escape turns left (the freer side). The left turn carries the pillar
+    toward the bow. With the memory, once it is forward of the beam the escape turns right
+    instead, and after the front clears it keeps turning away (reason 'side_close') until
+    the point is behind the beam again; then the mission's task returns. Without the
+    memory the escape turns left into the pillar and the mission returns at once."""
+    hz, r = 50, 0.5  # yaw rate while turning (rad/s)
+
+    def run(memory: bool) -> list[MissionOutput]:
+        m = _memory_mission(memory=memory)
+        outs = []
+        v, yaw = 0.2, 0.0
+        for n in range(4 * hz):
+            t = n / hz
+            front = 3.0 if t < 0.7 else 1.0 if t < 2.0 else None
+            left = 0.2 if n == 10 else 3.0
+            out = m.update({"F": front, "L": left, "R": 2.0}, t, surge_m_s=v, yaw_rate_rad_s=yaw)
+            v = 0.2 if out.nominal == "F" else 0.05
+            yaw = {"L": r, "R": -r}.get(out.nominal, 0.0)
+            outs.append(out)
+        return outs
+
+    off, on = run(False), run(True)
+    start = round(0.7 * hz)
+    assert off[start].nominal == on[start].nominal == "L"  # the freer side first
+    assert [o.nominal for o in off[start : 2 * hz]] == ["L"] * (2 * hz - start)
+    # with the memory: the point, 0.1 m aft of the beam, comes forward at
+    # r y - v = 0.5 * 0.3 - 0.05 = 0.1 m/s and crosses the beam after ~1.0 s
+    switch = next(i for i in range(start, 2 * hz) if on[i].nominal == "R")
+    assert 0.85 * hz <= switch - start <= 1.05 * hz
+    assert on[switch].escape == "front_blocked"
+    assert all(o.nominal == "R" for o in on[switch : 2 * hz])
+    # front clear at t = 2 s: without the memory the mission's task returns at once
+    assert off[2 * hz + 1].escape == "" and off[2 * hz + 1].nominal == "F"
+    # with it, the right turn goes on while the point is forward of the beam or ends at
+    # once if the right turn already carried it behind; never a left turn again
+    assert all(o.nominal in ("R", "F") for o in on[switch:])
+    assert on[-1].nominal == "F" and on[-1].escape == ""
+    # in the mission phase a remembered point forward of the beam on one side turns away
+    m = _memory_mission()
+    m.update({"L": 0.2, "F": 3.0}, 0.0)  # (0, 0.3)
+    out = m.update({"F": 3.0}, 0.2, yaw_rate_rad_s=0.5)  # now (0.3 sin 0.1, 0.3 cos 0.1)
+    assert (out.nominal, out.escape) == ("R", "side_close")
+    m.update({"R": 0.2, "F": 3.0}, 0.22)  # one on the right too: no side to turn to
+    out = m.update({"F": 3.0}, 0.3, yaw_rate_rad_s=-0.1)
+    assert m._near() == (True, True)
+    assert (out.nominal, out.escape) == ("F", "")
