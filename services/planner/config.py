@@ -128,30 +128,6 @@ class MissionSection(Section):
     reports that echo instead (to the chain and the escape rules). The sonars lose ~2 % of
     echoes at random; a lost echo read as "free" flips an escape's side or releases it.
     0 = off (every reading as it comes, the source's behaviour)."""
-    memory: bool = False
-    """Obstacle memory (docs/planner.md "Obstacle memory"): echoes of the F, L and R sonars
-    nearer than memory_range_m are kept as points in the body frame (FLU, m), carried by
-    dead reckoning of the estimated surge speed and yaw rate, for memory_s. A remembered
-    point beside the bow (forward of memory_x_m, within memory_clear_m of the hull centre,
-    outside every cone now) on the side an escape turns to makes the escape turn the other
-    way (or back off if both sides hold one); one in the mission phase turns away from it.
-    Off by default (the SPEC's chain and the previous behaviour)."""
-    memory_s: float = Field(default=2.0, gt=0.0, allow_inf_nan=False)
-    """How long a remembered point is kept (s)."""
-    memory_range_m: float = Field(default=1.0, gt=0.0, allow_inf_nan=False)
-    """Only echoes nearer than this (m, from the sonar) are remembered."""
-    memory_clear_m: float = Field(default=0.5, gt=0.0, allow_inf_nan=False)
-    """Clearance radius (m, from the hull centre): a remembered point within it is close."""
-    memory_x_m: float = Field(default=0.0, allow_inf_nan=False)
-    """Only points forward of this (body x, m) count: behind it a turn or a forward run
-    carries the point away from the bow."""
-    memory_mission: bool = True
-    """With memory: in the mission phase (no escape), a close remembered point on one side
-    and none on the other turns the robot away from it (escape reason 'side_close') until
-    the point is behind memory_x_m."""
-    memory_mount_m: tuple[float, float, float] = (0.25, 0.10, 0.10)
-    """Mounting distances of the F, L and R sonars from the hull centre (m), to place an
-    echo at range s: F at (l_F + s, 0), L at (0, l_L + s), R at (0, -(l_R + s))."""
 
 
 class FuzzySection(Section):

@@ -157,17 +157,6 @@ class Mission:
         self._hold_s = m.echo_hold_s
         # last echo of each sonar: (range m, time s); used only with echo_hold_s > 0
         self._echo: dict[str, tuple[float, float]] = {}
-        self._mem_on = m.memory
-        self._mem_s = m.memory_s
-        self._mem_range = m.memory_range_m
-        self._mem_clear2 = m.memory_clear_m * m.memory_clear_m
-        self._mem_x = m.memory_x_m
-        self._mem_mission = m.memory_mission
-        self._mem_mount = m.memory_mount_m
-        # remembered points: body-frame x, y (m, FLU) and the time they were seen (s)
-        self._mx = np.empty(0)
-        self._my = np.empty(0)
-        self._mt = np.empty(0)
         self._rate_independent = cfg.chain.rate_independent
         self._dt0 = 1.0 / cfg.rate_hz
         self._max_range = self.predictor.max_range
@@ -257,17 +246,6 @@ class Mission:
                     self._backing = s < lim
                     if self._backing:
                         return ("B" if nominal == "F" else "F"), reason
-                if self._mem_on:
-                    near_l, near_r = self._near()
-                    if near_l or near_r:
-                        near_side = near_l if self._side == "L" else near_r
-                        near_other = near_r if self._side == "L" else near_l
-                        if near_side:
-                            if near_other:
-                                # both sides hold a point beside the bow: back off
-                                return ("B" if nominal == "F" else "F"), reason
-                            # the turn would sweep the bow into it: turn the other way
-                            self._side = "R" if self._side == "L" else "L"
                 return self._side, reason
             self._backing = False
         if self._vertical_on and nominal not in _WAY_VERTICAL:
@@ -283,63 +261,7 @@ class Mission:
                     return self._vert_task, (
                         "bottom_close" if self._vert_task == "U" else "surface_close"
                     )
-        if self._mem_on and self._mem_mission and nominal == "F":
-            near_l, near_r = self._near()
-            if near_l != near_r:
-                return ("R" if near_l else "L"), "side_close"
         return nominal, ""
-
-    def _remember(
-        self, ranges: Mapping[str, float | None], t: float, dt: float, v: float, r: float
-    ) -> None:
-        """Carry the remembered points over dt (s) by dead reckoning, drop the old ones and
-        add this cycle's near F, L, R echoes.
-
-        The body moves v dt (m) along x and turns by psi = r dt (rad, yaw rate r positive
-        left); a point fixed in the water at p in the old body frame is at
-        p' = R(-psi) (p - (v dt, 0)) in the new one:
-        x' = cos(psi) (x - v dt) + sin(psi) y, y' = -sin(psi) (x - v dt) + cos(psi) y.
-        """
-        mx, my, mt = self._mx, self._my, self._mt
-        if mx.size:
-            psi = r * dt
-            c, s = math.cos(psi), math.sin(psi)
-            xs = mx - v * dt
-            mx, my = c * xs + s * my, c * my - s * xs
-            keep = t - mt <= self._mem_s
-            if not keep.all():
-                mx, my, mt = mx[keep], my[keep], mt[keep]
-        lo, hi = self._min_range, self._mem_range
-        lf, ll, lr = self._mem_mount
-        nx: list[float] = []
-        ny: list[float] = []
-        s_f, s_l, s_r = ranges.get("F"), ranges.get("L"), ranges.get("R")
-        if s_f is not None and lo <= s_f < hi:
-            nx.append(lf + s_f)
-            ny.append(0.0)
-        if s_l is not None and lo <= s_l < hi:
-            nx.append(0.0)
-            ny.append(ll + s_l)
-        if s_r is not None and lo <= s_r < hi:
-            nx.append(0.0)
-            ny.append(-(lr + s_r))
-        if nx:
-            mx = np.concatenate((mx, nx))
-            my = np.concatenate((my, ny))
-            mt = np.concatenate((mt, [t] * len(nx)))
-        self._mx, self._my, self._mt = mx, my, mt
-
-    def _near(self) -> tuple[bool, bool]:
-        """(left, right): a remembered point forward of memory_x_m within memory_clear_m
-        of the hull centre on that side (y > 0 left, y < 0 right)."""
-        mx, my = self._mx, self._my
-        if not mx.size:
-            return False, False
-        close = (mx > self._mem_x) & (mx * mx + my * my < self._mem_clear2)
-        if not close.any():
-            return False, False
-        yc = my[close]
-        return bool((yc > 0.0).any()), bool((yc < 0.0).any())
 
     def _hold_echoes(self, ranges: Mapping[str, float | None], t: float) -> dict[str, float | None]:
         """Ranges with lost echoes filled in: a sonar without an echo now (None, NaN or
@@ -357,19 +279,8 @@ class Mission:
                 out[k] = last[0] if last is not None and 0.0 <= t - last[1] <= hold else s
         return out
 
-    def update(
-        self,
-        ranges: Ranges,
-        t_s: float,
-        *,
-        surge_m_s: float = 0.0,
-        yaw_rate_rad_s: float = 0.0,
-    ) -> MissionOutput:
-        """Run one planner cycle at time ``t_s`` (s) and return the prediction.
-
-        ``surge_m_s`` (m/s, body x) and ``yaw_rate_rad_s`` (rad/s, positive left) are the
-        estimated motion, used only by the obstacle memory (``mission.memory``) to carry
-        remembered points over the cycle's dt; non-finite values count as 0."""
+    def update(self, ranges: Ranges, t_s: float) -> MissionOutput:
+        """Run one planner cycle at time ``t_s`` (s) and return the prediction."""
         t = float(t_s)
         if not math.isfinite(t):
             raise ValueError(f"t_s={t_s!r} must be finite")
@@ -378,15 +289,10 @@ class Mission:
             if len(seq) != 6:
                 raise ValueError(f"ranges must have 6 entries (F,B,L,R,D,U), got {len(seq)}")
             ranges = dict(zip(SONARS, seq, strict=True))
-        raw = ranges
         if self._hold_s > 0.0:
             ranges = self._hold_echoes(ranges, float(t_s))
         # a clock that steps back counts as no time passing
         dt = self._dt0 if self._last_t is None else max(0.0, t - self._last_t)
-        if self._mem_on:
-            v = surge_m_s if math.isfinite(surge_m_s) else 0.0
-            r = yaw_rate_rad_s if math.isfinite(yaw_rate_rad_s) else 0.0
-            self._remember(raw, t, dt, v, r)
         self._last_t = t if self._last_t is None else max(t, self._last_t)
 
         if self._mode == "hold":

@@ -32,9 +32,7 @@ def plan(
     mission: Mission, fuzzy: FuzzyController, st: EstimatedState
 ) -> tuple[PlannerCommand, Prediction]:
     """One planner cycle for one estimated state (pure given the two cores)."""
-    out = mission.update(
-        st.ranges_m, st.t_s, surge_m_s=st.surge_m_s, yaw_rate_rad_s=st.rates_rad_s[2]
-    )
+    out = mission.update(st.ranges_m, st.t_s)
     q = out.q
     # Rule-base pitch rate is the bow's rate of climb; body pitch rate q (FLU) is bow-down.
     thrust, steer, ballast = fuzzy.evaluate(
