@@ -213,8 +213,10 @@ def test_outputs_always_within_limits(
         assert r.pwm == (0, 0, 0) and r.source == "estop"
     if depth is None or depth >= 2.0:
         assert r.ballast >= 0.0
-    if depth is not None and depth >= 2.0 and r.source != "estop" and "stale" not in r.reason:
-        assert r.ballast >= 10.0  # the depth limit makes it rise in every mode
+    if depth is not None and depth >= 2.0 and r.source != "estop":
+        # Sensing is fresh here (run()), so the depth limit makes it rise in every mode,
+        # failsafe included.
+        assert r.ballast >= 10.0
     elif r.source in ("failsafe", "estop") or r.reason in ("hold", "manual: no teleop"):
         assert r.pwm == (0, 0, 0)
 
@@ -312,3 +314,12 @@ def test_config_defaults_and_errors() -> None:
         ActuationConfig(on_teleop_lapse="coast")  # type: ignore[arg-type]
     with pytest.raises(ValidationError, match="min_depth_m"):
         ActuationConfig(min_depth_m=3.0)
+
+
+def test_depth_limit_holds_in_failsafe_and_hold() -> None:
+    """Neutral is not enough below max depth: a stale planner or hold still rises."""
+    stale = run(planner=SpeedRequest(1, 1, -5, NOW - 1.0), depth_m=2.5)
+    assert stale.source == "failsafe" and stale.ballast == 10.0 and stale.pwm[2] > 0
+    assert "planner stale" in stale.reason and "max depth" in stale.reason
+    held = run(mode="hold", depth_m=2.5)
+    assert held.ballast == 10.0 and held.thrust == 0.0 and held.steer == 0.0
