@@ -45,7 +45,7 @@ from services.planner.service import plan
 from services.sensing.estimator import StateEstimator
 from services.sim.device import SimulatedArduino
 from services.sim.physics import State, rotation
-from services.sim.sensors import SONAR_AXES, SensorModel
+from services.sim.sensors import SensorModel
 from services.sim.world import World
 
 __all__ = [
@@ -171,37 +171,7 @@ class LazyRanges:
         return v
 
     def _compute(self, k: int) -> float:
-        m, s = self._m, self._s
-        world = m.world
-        if world is None:
-            return math.inf
-        r0, r1, r2 = self._rot
-        bx, by, bz = SONAR_AXES[k]
-        ax = r0[0] * bx + r0[1] * by + r0[2] * bz
-        ay = r1[0] * bx + r1[1] * by + r1[2] * bz
-        az = r2[0] * bx + r2[1] * by + r2[2] * bz
-        mount = m.cfg.sonar_mount_m[k]
-        cone = m._cones[k]
-
-        def rays() -> list[tuple[float, float, float]]:
-            return [
-                (
-                    r0[0] * x + r0[1] * y + r0[2] * z,
-                    r1[0] * x + r1[1] * y + r1[2] * z,
-                    r2[0] * x + r2[1] * y + r2[2] * z,
-                )
-                for x, y, z in cone
-            ]
-
-        d, _ = world.cone_cast(
-            (s.x + mount * ax, s.y + mount * ay, s.z + mount * az),
-            (ax, ay, az),
-            rays,
-            m._half,
-            m.cfg.sonar_max_range_m,
-            m._max_inc,
-        )
-        return d
+        return self._m.true_range(self._s, k, self._rot)
 
 
 def run_course(

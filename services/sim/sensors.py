@@ -35,8 +35,11 @@ from numpy.typing import NDArray
 
 from services.bridge.protocol import NO_ECHO, Sensors
 from services.sim.config import PlantConfig, SensorConfig
-from services.sim.physics import State, rotation
+from services.sim.physics import State, Triple, rotation
 from services.sim.world import World
+
+Rotation = tuple[Triple, Triple, Triple]
+"""Body-to-world rotation matrix rows (physics.rotation)."""
 
 G0 = 9.80665
 """Standard gravity for the accelerometer's LSB scale (m/s^2)."""
@@ -120,38 +123,42 @@ class SensorModel:
         """Distance (m) from each sonar F..U (from its mounting point l_k u_k) to the
         nearest echoing surface in its cone (World.cone_cast); inf when none lies within
         the maximum range or without a world."""
+        rot = rotation(s.roll, s.pitch, s.yaw)
+        return tuple(self.true_range(s, k, rot) for k in range(6))
+
+    def true_range(self, s: State, k: int, rot: Rotation | None = None) -> float:
+        """:meth:`true_ranges` for sonar ``k`` alone (``rot``: the body-to-world rotation
+        of ``s`` if the caller has it), so a caller can cast only the sonars that fire."""
         world = self.world
         if world is None:
-            return (math.inf,) * 6
-        r0, r1, r2 = rotation(s.roll, s.pitch, s.yaw)
-        out = []
-        for k, (bx, by, bz) in enumerate(SONAR_AXES):
-            ax = r0[0] * bx + r0[1] * by + r0[2] * bz
-            ay = r1[0] * bx + r1[1] * by + r1[2] * bz
-            az = r2[0] * bx + r2[1] * by + r2[2] * bz
-            m = self.cfg.sonar_mount_m[k]
-            cone = self._cones[k]
+            return math.inf
+        r0, r1, r2 = rot if rot is not None else rotation(s.roll, s.pitch, s.yaw)
+        bx, by, bz = SONAR_AXES[k]
+        ax = r0[0] * bx + r0[1] * by + r0[2] * bz
+        ay = r1[0] * bx + r1[1] * by + r1[2] * bz
+        az = r2[0] * bx + r2[1] * by + r2[2] * bz
+        m = self.cfg.sonar_mount_m[k]
+        cone = self._cones[k]
 
-            def rays(cone: list[tuple[float, ...]] = cone) -> list[tuple[float, float, float]]:
-                return [
-                    (
-                        r0[0] * x + r0[1] * y + r0[2] * z,
-                        r1[0] * x + r1[1] * y + r1[2] * z,
-                        r2[0] * x + r2[1] * y + r2[2] * z,
-                    )
-                    for x, y, z in cone
-                ]
+        def rays() -> list[tuple[float, float, float]]:
+            return [
+                (
+                    r0[0] * x + r0[1] * y + r0[2] * z,
+                    r1[0] * x + r1[1] * y + r1[2] * z,
+                    r2[0] * x + r2[1] * y + r2[2] * z,
+                )
+                for x, y, z in cone
+            ]
 
-            d, _ = world.cone_cast(
-                (s.x + m * ax, s.y + m * ay, s.z + m * az),
-                (ax, ay, az),
-                rays,
-                self._half,
-                self.cfg.sonar_max_range_m,
-                self._max_inc,
-            )
-            out.append(d)
-        return tuple(out)
+        d, _ = world.cone_cast(
+            (s.x + m * ax, s.y + m * ay, s.z + m * az),
+            (ax, ay, az),
+            rays,
+            self._half,
+            self.cfg.sonar_max_range_m,
+            self._max_inc,
+        )
+        return d
 
     def _ping(self, true_m: float, rng: np.random.Generator) -> tuple[float, int]:
         """Listening time (s) and reading (mm) of one ping with true range ``true_m``."""
