@@ -378,7 +378,10 @@ def test_link_waits_for_hello_through_garbage_and_sends_nothing_before(backend: 
             hello = await link.connect_and_wait_hello()
             assert hello == HELLO and link.connected and link.hello == HELLO
             assert backend.rx == b"" and device.received == []
-            assert link.discarded_bytes > 0
+            # pyserial drains socket:// input on open, so over TCP the boot noise may be
+            # gone before the link reads anything (seen once in a full run); on the pty
+            # it is always there to wade through.
+            assert link.discarded_bytes > 0 or backend.name == "tcp"
             assert (link.crc_errors, link.framing_errors) == (0, 0)  # noise is not counted
             assert link.tx_dropped == 1
 
