@@ -128,6 +128,9 @@ class RunResult:
     """Wall-clock time of the run (s)."""
     pool: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Pool length, width, depth (m), for drawing."""
+    final_state: State | None = None
+    """The plant state at the end of the run (for checks that a change of the simulator's
+    code leaves what it computes unchanged)."""
 
     @property
     def speedup(self) -> float:
@@ -295,4 +298,5 @@ def run_course(
         contacts=contacts,
         wall_s=wall,
         pool=(p.length, p.width, p.depth),
+        final_state=state,
     )
