@@ -45,7 +45,7 @@ def _run(seed: int, duration_s: float) -> dict[str, Any]:
         "arrays": {k: np.asarray(getattr(r, k)).copy() for k in ARRAYS},
         "contacts": list(r.contacts),
         "metrics": metrics,
-        "final_state": dataclasses.astuple(fs) if fs is not None else None,
+        "final_state": tuple(fs) if fs is not None else None,
         "speedup": r.speedup,
     }
 

@@ -15,7 +15,17 @@ from hypothesis import strategies as st
 from services.common.settings import ConfigError
 from services.sim.config import PlantConfig
 from services.sim.physics import Plant, State
-from services.sim.world import World, generate_course, load_world
+from services.sim.world import (
+    World,
+    _box_rays,
+    _cylinder_rays,
+    _ray_cylinder,
+    _ray_sphere,
+    _slab3,
+    _sphere_rays,
+    generate_course,
+    load_world,
+)
 
 WORLDS = Path(__file__).resolve().parents[1] / "services" / "sim" / "worlds"
 DT = 0.005
@@ -238,6 +248,144 @@ def test_cone_cast_planes_exact_and_specular() -> None:
     # Looking down at the bottom from 0.4 m: normal incidence, exact.
     d, what = w.cone_cast((0.0, 0.0, -0.4), (0.0, 0.0, -1.0), rays, half, 5.0, inc)
     assert what == "bottom" and abs(d - 0.45) < 1e-9
+
+
+# The sonar cone casts use ray-bundle versions of the single-ray primitives (the per-origin
+# work done once per cone): they must give the very same floats, not merely close ones.
+_coord = st.floats(-3.0, 3.0, allow_nan=False)
+_dirs = st.lists(st.tuples(_coord, _coord, _coord), min_size=1, max_size=9)
+
+
+def _unit(dirs: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+    out = []
+    for x, y, z in dirs:
+        n = math.sqrt(x * x + y * y + z * z)
+        # axis-parallel rays exercise the slabs' and the cylinder's parallel branches
+        out.append((x / n, y / n, z / n) if n > 1e-3 else (0.0, 0.0, 1.0))
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(_coord, _coord, _coord),
+    _dirs,
+    st.tuples(_coord, _coord, _coord),
+    st.floats(-math.pi, math.pi),
+    st.tuples(*(st.floats(0.05, 1.5),) * 3),
+)
+def test_box_ray_bundle_equals_single_rays_exactly(
+    o: tuple[float, float, float],
+    dirs: list[tuple[float, float, float]],
+    centre: tuple[float, float, float],
+    yaw: float,
+    half: tuple[float, float, float],
+) -> None:
+    rays = _unit(dirs)
+    c, s = math.cos(yaw), math.sin(yaw)
+    cx, cy, cz = centre
+    rx, ry = o[0] - cx, o[1] - cy
+    want = min(
+        _slab3(
+            c * rx + s * ry,
+            -s * rx + c * ry,
+            o[2] - cz,
+            c * dx + s * dy,
+            -s * dx + c * dy,
+            dz,
+            *half,
+        )
+        for dx, dy, dz in rays
+    )
+    assert _box_rays(*o, rays, cx, cy, cz, c, s, *half) == want
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(_coord, _coord, _coord),
+    _dirs,
+    st.tuples(_coord, _coord),
+    st.floats(0.05, 1.0),
+    st.tuples(st.floats(-3.0, 0.0), st.floats(0.01, 3.0)),
+)
+def test_cylinder_ray_bundle_equals_single_rays_exactly(
+    o: tuple[float, float, float],
+    dirs: list[tuple[float, float, float]],
+    centre: tuple[float, float],
+    r: float,
+    zs: tuple[float, float],
+) -> None:
+    rays = [*_unit(dirs), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)]
+    z0, z1 = zs[0], zs[0] + zs[1]
+    cx, cy = centre
+    want = min(
+        _ray_cylinder(o[0] - cx, o[1] - cy, o[2], dx, dy, dz, r, z0, z1) for dx, dy, dz in rays
+    )
+    assert _cylinder_rays(*o, rays, cx, cy, r, z0, z1) == want
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.tuples(_coord, _coord, _coord),
+    _dirs,
+    st.tuples(_coord, _coord, _coord),
+    st.floats(0.05, 1.5),
+)
+def test_sphere_ray_bundle_equals_single_rays_exactly(
+    o: tuple[float, float, float],
+    dirs: list[tuple[float, float, float]],
+    centre: tuple[float, float, float],
+    r: float,
+) -> None:
+    rays = _unit(dirs)
+    cx, cy, cz = centre
+    want = min(_ray_sphere(o[0] - cx, o[1] - cy, o[2] - cz, dx, dy, dz, r) for dx, dy, dz in rays)
+    assert _sphere_rays(*o, rays, cx, cy, cz, r) == want
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.integers(0, 200),
+    st.floats(-0.6, 0.6),
+    st.floats(-0.6, 0.6),
+    st.floats(0.0, 1.0),
+    st.floats(0.01, 0.6),
+)
+def test_may_contact_false_only_when_no_contact(
+    seed: int, fx: float, fy: float, fz: float, radius: float
+) -> None:
+    """The physics' cheap first test never hides a contact: sample points all over a
+    course (fractions of the pool), half of them next to an obstacle."""
+    w = generate_course(seed)
+    p = w.spec.pool
+    x, y = w.to_pool(fx * p.length, fy * p.width)  # pool frame = world frame here
+    z = -fz * p.depth
+    if seed % 2 and w.obstacle_names:
+        cx, cy, cz, br = w._obstacles[seed % len(w._obstacles)][1:5]
+        x, y, z = cx + fx * 2 * br, cy + fy * 2 * br, max(min(cz + fz * br, 0.0), -p.depth)
+    assert w.may_contact(x, y, z, radius) or not w.contacts(x, y, z, radius)
+
+
+def test_may_contact_clear_at_the_start() -> None:
+    for seed in range(20):
+        w = generate_course(seed)
+        x, y, z, _ = w.start
+        assert not w.may_contact(x, y, z, 0.25)  # >= 1 m from every obstacle and wall
+        assert w.may_contact(x, y, -w.depth + 0.1, 0.25)  # in the bottom
+
+
+def test_plant_caches_dt_terms_per_dt() -> None:
+    """Two step sizes in turn give what each gives alone (the dt cache follows dt)."""
+    plant = Plant(PlantConfig(), None)
+    s0 = plant.initial_state()
+    a1 = plant.step(s0, (30.0, 10.0, -5.0), 0.005)
+    b1 = plant.step(s0, (30.0, 10.0, -5.0), 0.02)
+    a2 = Plant(PlantConfig(), None).step(s0, (30.0, 10.0, -5.0), 0.005)
+    b2 = Plant(PlantConfig(), None).step(s0, (30.0, 10.0, -5.0), 0.02)
+    assert a1 == a2 and b1 == b2 and a1 != b1
+    # first-order lag over one step: omega = omega_cmd (1 - exp(-dt / tau)) from rest
+    tau = PlantConfig().motor_time_constant_s
+    assert a1.speed[0] == pytest.approx(30.0 * (1.0 - math.exp(-0.005 / tau)), rel=1e-12)
+    assert b1.speed[0] == pytest.approx(30.0 * (1.0 - math.exp(-0.02 / tau)), rel=1e-12)
 
 
 # ------------------------------------------------------------------ world files

@@ -34,7 +34,7 @@ their derivation in docs/simulator.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from services.sim.config import PlantConfig
 from services.sim.world import World
@@ -42,9 +42,10 @@ from services.sim.world import World
 Triple = tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
-class State:
-    """The plant's state at time ``t`` (s); frames and units in the module docstring."""
+class State(NamedTuple):
+    """The plant's state at time ``t`` (s); frames and units in the module docstring.
+
+    An immutable named tuple (built once per physics step, so it must be cheap to make)."""
 
     t: float = 0.0
     x: float = 0.0
@@ -111,6 +112,58 @@ class Plant:
         self.hull_offsets: tuple[float, ...] = offsets
         """Body-x offsets of the hull's spheres (m)."""
         self._bound = hl + rad
+        # Products that step() would otherwise form every call, grouped exactly as the
+        # equations evaluate them left to right (so the results are bit-identical).
+        self._rho_g = self.rho * c.gravity_m_s2
+        self._air_p_atm = c.air_volume_m3 * c.atmospheric_pressure_pa
+        self._lead_half = self._lead * 0.5
+        self._neg_steer_coeff = -c.steer_coeff_n_m_s2
+        self._dt = math.nan
+        self._dt_terms = (0.0, 0.0, 0.0, 0.0)
+        # The coefficients step() reads, as one tuple (a tuple unpack is several times
+        # cheaper than as many attribute reads of a pydantic model); order as unpacked there.
+        self._coeffs = (
+            c.gravity_m_s2,
+            c.motor_max_speed_rad_s,
+            c.motor_depth_loss_per_m,
+            c.ballast_stroke_m,
+            c.thrust_gear_ratio,
+            c.thrust_coeff_n_s2,
+            c.steer_gear_ratio,
+            c.dry_mass_kg,
+            c.atmospheric_pressure_pa,
+            c.added_mass_surge_kg,
+            c.drag_surge_quad_kg_m,
+            c.drag_surge_lin_kg_s,
+            c.added_mass_sway_kg,
+            c.drag_sway_quad_kg_m,
+            c.drag_sway_lin_kg_s,
+            c.added_mass_heave_kg,
+            c.drag_heave_quad_kg_m,
+            c.drag_heave_lin_kg_s,
+            c.inertia_yaw_kg_m2,
+            c.drag_yaw_quad_n_m_s2,
+            c.drag_yaw_lin_n_m_s,
+            c.metacentric_height_m,
+            c.inertia_roll_kg_m2,
+            c.inertia_pitch_kg_m2,
+            c.thrust_pitch_arm_m,
+        )
+
+    def _step_terms(self, dt: float) -> tuple[float, float, float, float]:
+        """The factors of ``step`` that depend on ``dt`` (s) only: the motor lag
+        1 - exp(-dt / tau_m), the fill decay exp(-k dt / A) and the roll and pitch drag
+        denominators 1 + dt c / I; cached for the last dt (a pure function of dt)."""
+        if dt != self._dt:
+            c = self.cfg
+            self._dt_terms = (
+                1.0 - math.exp(-dt / c.motor_time_constant_s),
+                math.exp(-self._fill_rate * dt),
+                1.0 + dt * c.drag_roll_lin_n_m_s / c.inertia_roll_kg_m2,
+                1.0 + dt * c.drag_pitch_lin_n_m_s / c.inertia_pitch_kg_m2,
+            )
+            self._dt = dt
+        return self._dt_terms
 
     def _hull_contacts(
         self, x: float, y: float, z: float, fx: float, fy: float, fz: float
@@ -119,7 +172,7 @@ class Plant:
         world = (fx, fy, fz)): name -> (normal x, y, z, depth)."""
         world = self.world
         assert world is not None
-        if not world.contacts(x, y, z, self._bound):
+        if not world.may_contact(x, y, z, self._bound) or not world.contacts(x, y, z, self._bound):
             return {}
         out: dict[str, tuple[float, float, float, float]] = {}
         rad = self.cfg.hull_radius_m
@@ -192,78 +245,117 @@ class Plant:
     # --------------------------------------------------------------------- step
     def step(self, s: State, cmd: Triple, dt: float) -> State:
         """Advance the state by ``dt`` (s) under the motor speed commands ``cmd`` =
-        (thrust, steer, ballast) in rad/s of each shaft. Equations: module docstring."""
+        (thrust, steer, ballast) in rad/s of each shaft. Equations: module docstring.
+
+        Written for speed (it runs 200 times per simulated second): plain locals, no
+        helper calls on the common path, min/max spelt as comparisons with the same
+        results, the rotation R = Rz(yaw) Ry(pitch) Rx(roll) of :func:`rotation` inlined."""
         if not dt > 0.0:
             raise ValueError(f"dt must be > 0 s, got {dt}")
-        c = self.cfg
-        g = c.gravity_m_s2
+        (
+            g,
+            lim,
+            depth_loss,
+            stroke,
+            thrust_gear,
+            thrust_coeff,
+            steer_gear,
+            dry_mass,
+            p_atm,
+            added_u,
+            drag_u_quad,
+            drag_u_lin,
+            added_v,
+            drag_v_quad,
+            drag_v_lin,
+            added_w,
+            drag_w_quad,
+            drag_w_lin,
+            iz,
+            drag_r_quad,
+            drag_r_lin,
+            bg,
+            ix,
+            iy,
+            thrust_arm,
+        ) = self._coeffs
+        a, fill_decay, den_p, den_q = self._step_terms(dt)
         depth = -s.z
+        dpos = 0.0 if depth < 0.0 else depth  # max(depth, 0)
         # Motors: exact first-order lag toward the (depth-derated, clamped) command.
-        lim = c.motor_max_speed_rad_s
-        derate = 1.0 / (1.0 + c.motor_depth_loss_per_m * max(depth, 0.0))
-        a = 1.0 - math.exp(-dt / c.motor_time_constant_s)
+        nlim = -lim
+        derate = 1.0 / (1.0 + depth_loss * dpos)
         w0d, w0s, w0b = s.speed
-        wd = w0d + (min(max(cmd[0], -lim), lim) * derate - w0d) * a
-        ws = w0s + (min(max(cmd[1], -lim), lim) * derate - w0s) * a
-        wb = w0b + (min(max(cmd[2], -lim), lim) * derate - w0b) * a
+        cd, cs, cb = cmd
+        cd = nlim if nlim > cd else cd
+        cs = nlim if nlim > cs else cs
+        cb = nlim if nlim > cb else cb
+        wd = w0d + ((lim if lim < cd else cd) * derate - w0d) * a
+        ws = w0s + ((lim if lim < cs else cs) * derate - w0s) * a
+        wb = w0b + ((lim if lim < cb else cb) * derate - w0b) * a
         # Ballast piston: the screw moves H; at an end stop the motor stalls.
-        piston = s.piston - self._lead * 0.5 * (w0b + wb) * dt
+        piston = s.piston - self._lead_half * (w0b + wb) * dt
         if piston <= 0.0:
             piston, wb, w0b = 0.0, 0.0, 0.0
-        elif piston >= c.ballast_stroke_m:
-            piston, wb, w0b = c.ballast_stroke_m, 0.0, 0.0
+        elif piston >= stroke:
+            piston, wb, w0b = stroke, 0.0, 0.0
         a0, a1, a2 = s.angle
         angle = (
             a0 + 0.5 * (w0d + wd) * dt,
             a1 + 0.5 * (w0s + ws) * dt,
             a2 + 0.5 * (w0b + wb) * dt,
         )
-        fill = piston + (s.fill - piston) * math.exp(-self._fill_rate * dt)
+        fill = piston + (s.fill - piston) * fill_decay
         # Forces.
-        nd = c.thrust_gear_ratio * wd
-        thrust = c.thrust_coeff_n_s2 * nd * abs(nd)
-        ns = c.steer_gear_ratio * ws
-        yaw_moment = -c.steer_coeff_n_m_s2 * ns * abs(ns)
-        mass = c.dry_mass_kg + self._water_per_m * fill
-        f_up = self.buoyancy(depth, fill)
-        cf, sf = math.cos(s.roll), math.sin(s.roll)
-        ct, st = math.cos(s.pitch), math.sin(s.pitch)
-        fx, fy, fz = -st * f_up, sf * ct * f_up, cf * ct * f_up
+        nd = thrust_gear * wd
+        thrust = thrust_coeff * nd * abs(nd)
+        ns = steer_gear * ws
+        yaw_moment = self._neg_steer_coeff * ns * abs(ns)
+        water = self._water_per_m * fill
+        mass = dry_mass + water
+        # buoyancy(depth, fill), inlined
+        vol = self._v_solid + self._air_p_atm / (p_atm + self._rho_g * dpos)
+        f_up = (self.rho * vol - dry_mass - water) * g
+        roll0, pitch0 = s.roll, s.pitch
+        cf, sf = math.cos(roll0), math.sin(roll0)
+        ct, st = math.cos(pitch0), math.sin(pitch0)
         # Translation, semi-implicit drag.
-        mu = mass + c.added_mass_surge_kg
-        u = (s.u + dt * (thrust + fx) / mu) / (
-            1.0 + dt * (c.drag_surge_quad_kg_m * abs(s.u) + c.drag_surge_lin_kg_s) / mu
+        u0, v0, w0 = s.u, s.v, s.w
+        mu = mass + added_u
+        u = (u0 + dt * (thrust + -st * f_up) / mu) / (
+            1.0 + dt * (drag_u_quad * abs(u0) + drag_u_lin) / mu
         )
-        mv = mass + c.added_mass_sway_kg
-        v = (s.v + dt * fy / mv) / (
-            1.0 + dt * (c.drag_sway_quad_kg_m * abs(s.v) + c.drag_sway_lin_kg_s) / mv
+        mv = mass + added_v
+        v = (v0 + dt * (sf * ct * f_up) / mv) / (
+            1.0 + dt * (drag_v_quad * abs(v0) + drag_v_lin) / mv
         )
-        mw = mass + c.added_mass_heave_kg
-        w = (s.w + dt * fz / mw) / (
-            1.0 + dt * (c.drag_heave_quad_kg_m * abs(s.w) + c.drag_heave_lin_kg_s) / mw
+        mw = mass + added_w
+        w = (w0 + dt * (cf * ct * f_up) / mw) / (
+            1.0 + dt * (drag_w_quad * abs(w0) + drag_w_lin) / mw
         )
         # Rotation.
-        iz = c.inertia_yaw_kg_m2
-        r = (s.r + dt * yaw_moment / iz) / (
-            1.0 + dt * (c.drag_yaw_quad_n_m_s2 * abs(s.r) + c.drag_yaw_lin_n_m_s) / iz
-        )
-        restoring = mass * g * c.metacentric_height_m
-        ix, iy = c.inertia_roll_kg_m2, c.inertia_pitch_kg_m2
-        p = (s.p - dt * restoring * sf * ct / ix) / (1.0 + dt * c.drag_roll_lin_n_m_s / ix)
-        q = (s.q + dt * (c.thrust_pitch_arm_m * thrust - restoring * st) / iy) / (
-            1.0 + dt * c.drag_pitch_lin_n_m_s / iy
-        )
+        r0_ = s.r
+        r = (r0_ + dt * yaw_moment / iz) / (1.0 + dt * (drag_r_quad * abs(r0_) + drag_r_lin) / iz)
+        restoring = mass * g * bg
+        p = (s.p - dt * restoring * sf * ct / ix) / den_p
+        q = (s.q + dt * (thrust_arm * thrust - restoring * st) / iy) / den_q
         # Euler-angle kinematics with the new rates.
-        tt = st / ct if abs(ct) > 1e-9 else 0.0
-        roll = s.roll + dt * (p + (q * sf + r * cf) * tt)
-        pitch = s.pitch + dt * (q * cf - r * sf)
-        yaw = s.yaw + dt * (q * sf + r * cf) / (ct if abs(ct) > 1e-9 else 1e-9)
+        big_ct = abs(ct) > 1e-9
+        tt = st / ct if big_ct else 0.0
+        roll = roll0 + dt * (p + (q * sf + r * cf) * tt)
+        pitch = pitch0 + dt * (q * cf - r * sf)
+        yaw = s.yaw + dt * (q * sf + r * cf) / (ct if big_ct else 1e-9)
         yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
-        rot = rotation(roll, pitch, yaw)
-        r0, r1, r2 = rot
-        vx = r0[0] * u + r0[1] * v + r0[2] * w
-        vy = r1[0] * u + r1[1] * v + r1[2] * w
-        vz = r2[0] * u + r2[1] * v + r2[2] * w
+        # rotation(roll, pitch, yaw)
+        cf, sf = math.cos(roll), math.sin(roll)
+        ct, st = math.cos(pitch), math.sin(pitch)
+        cp, sp = math.cos(yaw), math.sin(yaw)
+        r00, r01, r02 = cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf
+        r10, r11, r12 = sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf
+        r20, r21, r22 = -st, ct * sf, ct * cf
+        vx = r00 * u + r01 * v + r02 * w
+        vy = r10 * u + r11 * v + r12 * w
+        vz = r20 * u + r21 * v + r22 * w
         x = s.x + dt * vx
         y = s.y + dt * vy
         z = s.z + dt * vz
@@ -271,7 +363,7 @@ class Plant:
         names: tuple[str, ...] = ()
         clamped = False
         if self.world is not None:
-            hits = self._hull_contacts(x, y, z, r0[0], r1[0], r2[0])
+            hits = self._hull_contacts(x, y, z, r00, r10, r20)
             if hits:
                 names = tuple(hits)
                 for nx, ny, nz, pen in hits.values():
@@ -290,15 +382,10 @@ class Plant:
             if vz > 0.0:
                 vz, clamped = 0.0, True
         if clamped:
-            u = r0[0] * vx + r1[0] * vy + r2[0] * vz
-            v = r0[1] * vx + r1[1] * vy + r2[1] * vz
-            w = r0[2] * vx + r1[2] * vy + r2[2] * vz
+            u = r00 * vx + r10 * vy + r20 * vz
+            v = r01 * vx + r11 * vy + r21 * vz
+            w = r02 * vx + r12 * vy + r22 * vz
         # Body acceleration for the accelerometer: dv/dt + omega x v.
-        accel = (
-            (u - s.u) / dt + q * w - r * v,
-            (v - s.v) / dt + r * u - p * w,
-            (w - s.w) / dt + p * v - q * u,
-        )
         return State(
             s.t + dt,
             x,
@@ -317,7 +404,11 @@ class Plant:
             angle,
             piston,
             fill,
-            accel,
+            (
+                (u - u0) / dt + q * w - r * v,
+                (v - v0) / dt + r * u - p * w,
+                (w - w0) / dt + p * v - q * u,
+            ),
             names,
             surfaced,
         )

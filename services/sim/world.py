@@ -37,7 +37,8 @@ Vec3 = tuple[Real, Real, Real]
 
 INF = math.inf
 _EPS = 1e-12
-_RayFn = Callable[[float, float, float, float, float, float], float]
+_ConeFn = Callable[..., float]
+"""fn(ox, oy, oz, rays, *shape) -> nearest entry distance of the rays into the shape."""
 
 
 class _Model(BaseModel):
@@ -189,6 +190,10 @@ class World:
         self._sphs = [(n, *s.center, s.radius) for s, n in zip(spec.sphere, names[2], strict=True)]
         self.obstacle_names: tuple[str, ...] = (*names[0], *names[1], *names[2])
         self._obstacles = self._scalar_obstacles()
+        # the bounding tests of contacts(), without the names and shapes it needs on a hit
+        self._box_bounds = [(cx, cy, cz, br) for _, cx, cy, cz, _, _, _, _, _, br in self._boxes]
+        self._cyl_bounds = [(cx, cy, r, z0, z1) for _, cx, cy, r, z0, z1 in self._cyls]
+        self._sph_bounds = [(cx, cy, cz, r) for _, cx, cy, cz, r in self._sphs]
         self._arrays()
         self._check()
 
@@ -214,77 +219,21 @@ class World:
                 dst.append(name)
         return out
 
-    def _scalar_obstacles(self) -> list[tuple[str, float, float, float, float, _RayFn]]:
-        """Each obstacle's name, bounding sphere (centre, radius) and ray function."""
-        out: list[tuple[str, float, float, float, float, _RayFn]] = []
+    def _scalar_obstacles(
+        self,
+    ) -> list[tuple[str, float, float, float, float, _ConeFn, tuple[float, ...]]]:
+        """Each obstacle's name, bounding sphere (centre, radius), and the function that
+        casts a bundle of rays at it (:func:`_box_rays`, :func:`_cylinder_rays`,
+        :func:`_sphere_rays`) with its shape parameters."""
+        out: list[tuple[str, float, float, float, float, _ConeFn, tuple[float, ...]]] = []
         for name, cx, cy, cz, c, s, hx, hy, hz, br in self._boxes:
-
-            def box_ray(
-                ox: float,
-                oy: float,
-                oz: float,
-                dx: float,
-                dy: float,
-                dz: float,
-                cx: float = cx,
-                cy: float = cy,
-                cz: float = cz,
-                c: float = c,
-                s: float = s,
-                hx: float = hx,
-                hy: float = hy,
-                hz: float = hz,
-            ) -> float:
-                rx, ry = ox - cx, oy - cy
-                return _slab3(
-                    c * rx + s * ry,
-                    -s * rx + c * ry,
-                    oz - cz,
-                    c * dx + s * dy,
-                    -s * dx + c * dy,
-                    dz,
-                    hx,
-                    hy,
-                    hz,
-                )
-
-            out.append((name, cx, cy, cz, br, box_ray))
+            out.append((name, cx, cy, cz, br, _box_rays, (cx, cy, cz, c, s, hx, hy, hz)))
         for name, cx, cy, r, z0, z1 in self._cyls:
-
-            def cyl_ray(
-                ox: float,
-                oy: float,
-                oz: float,
-                dx: float,
-                dy: float,
-                dz: float,
-                cx: float = cx,
-                cy: float = cy,
-                r: float = r,
-                z0: float = z0,
-                z1: float = z1,
-            ) -> float:
-                return _ray_cylinder(ox - cx, oy - cy, oz, dx, dy, dz, r, z0, z1)
-
             half = (z1 - z0) / 2.0
-            out.append((name, cx, cy, z0 + half, math.hypot(r, half), cyl_ray))
+            bound = math.hypot(r, half)
+            out.append((name, cx, cy, z0 + half, bound, _cylinder_rays, (cx, cy, r, z0, z1)))
         for name, cx, cy, cz, r in self._sphs:
-
-            def sph_ray(
-                ox: float,
-                oy: float,
-                oz: float,
-                dx: float,
-                dy: float,
-                dz: float,
-                cx: float = cx,
-                cy: float = cy,
-                cz: float = cz,
-                r: float = r,
-            ) -> float:
-                return _ray_sphere(ox - cx, oy - cy, oz - cz, dx, dy, dz, r)
-
-            out.append((name, cx, cy, cz, r, sph_ray))
+            out.append((name, cx, cy, cz, r, _sphere_rays, (cx, cy, cz, r)))
         return out
 
     def _check(self) -> None:
@@ -456,8 +405,9 @@ class World:
         ax, ay, az = axis
         ca, sa = math.cos(half_angle), math.sin(half_angle)
         ci = math.cos(max_incidence)
-        lx, ly = self.to_pool(ox, oy)
+        dx0, dy0 = ox - self._ox, oy - self._oy  # to_pool(ox, oy), inlined
         c, s = self._pc, self._ps
+        lx, ly = c * dx0 + s * dy0, -s * dx0 + c * dy0
         best, what = INF, ""
         # (distance to the face, cos of the angle between the axis and the face's outward
         # normal = -inward), for +x, -x, +y, -y walls, bottom, surface.
@@ -478,30 +428,31 @@ class World:
             if cg >= ca:
                 t = d
             else:
-                cos_off = cg * ca + math.sqrt(max(1.0 - cg * cg, 0.0)) * sa
+                sin2 = 1.0 - cg * cg
+                cos_off = cg * ca + math.sqrt(0.0 if sin2 < 0.0 else sin2) * sa
                 if cos_off < ci or cos_off <= _EPS:
                     continue
                 t = d / cos_off
             if t < best:
                 best, what = t, name
-        limit = min(best, max_range)
+        limit = max_range if max_range < best else best
         world_rays: Sequence[Vec3] | None = None
-        for name, bx, by, bz, br, ray in self._obstacles:
+        for name, bx, by, bz, br, cast, shape in self._obstacles:
             vx, vy, vz = bx - ox, by - oy, bz - oz
             dist = math.sqrt(vx * vx + vy * vy + vz * vz)
             if dist - br >= limit:
                 continue
             if dist > br:
                 cos_b = (vx * ax + vy * ay + vz * az) / dist
-                if math.acos(max(-1.0, min(1.0, cos_b))) > half_angle + math.asin(br / dist):
+                cos_b = -1.0 if cos_b < -1.0 else (1.0 if cos_b > 1.0 else cos_b)
+                if math.acos(cos_b) > half_angle + math.asin(br / dist):
                     continue
             if world_rays is None:
                 world_rays = rays()
-            for dx, dy, dz in world_rays:
-                t = ray(ox, oy, oz, dx, dy, dz)
-                if t < best:
-                    best, what = t, name
-                    limit = min(best, max_range)
+            t = cast(ox, oy, oz, world_rays, *shape)
+            if t < best:
+                best, what = t, name
+                limit = max_range if max_range < best else best
         if best >= max_range:
             return INF, ""
         return best, what
@@ -666,6 +617,39 @@ class World:
                 out.append(Contact(name, 0.0, 0.0, 1.0, lim))
         return out
 
+    def may_contact(self, x: float, y: float, z: float, radius: float) -> bool:
+        """False when :meth:`contacts` of the same sphere is certainly empty (its own
+        bounding tests, in the same arithmetic, without building anything): a cheap
+        first test for the physics, which checks the hull every step."""
+        dx, dy = x - self._ox, y - self._oy
+        c, s = self._pc, self._ps
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        hl, hw = self._hl, self._hw
+        if (
+            lx + radius - hl > 0.0
+            or -lx + radius - hl > 0.0
+            or ly + radius - hw > 0.0
+            or -ly + radius - hw > 0.0
+            or -z + radius - self.depth > 0.0
+        ):
+            return True
+        for cx, cy, cz, br in self._box_bounds:
+            rx, ry, rz = x - cx, y - cy, z - cz
+            if rx * rx + ry * ry + rz * rz < (br + radius) ** 2:
+                return True
+        for cx, cy, r, z0, z1 in self._cyl_bounds:
+            rx, ry = x - cx, y - cy
+            if not (
+                math.sqrt(rx * rx + ry * ry) >= r + radius or z >= z1 + radius or z <= z0 - radius
+            ):
+                return True
+        for cx, cy, cz, r in self._sph_bounds:
+            rx, ry, rz = x - cx, y - cy, z - cz
+            lim = r + radius
+            if rx * rx + ry * ry + rz * rz < lim * lim:
+                return True
+        return False
+
     def clearance(
         self, x: float, y: float, z: float, radius: float, include_pool: bool = True
     ) -> tuple[float, str]:
@@ -805,6 +789,126 @@ def _ray_sphere(
     if -b + sq < 0.0:
         return INF
     return max(-b - sq, 0.0)
+
+
+# ------------------------------------------------ ray bundles (the sonar cone casts)
+# The same arithmetic as _slab3, _ray_cylinder and _ray_sphere, operation for operation
+# (so every distance is bit-identical), with what depends only on the shared origin
+# computed once for all the rays of a cone; min/max spelt as comparisons.
+def _box_rays(
+    ox: float,
+    oy: float,
+    oz: float,
+    rays: Sequence[Vec3],
+    cx: float,
+    cy: float,
+    cz: float,
+    c: float,
+    s: float,
+    hx: float,
+    hy: float,
+    hz: float,
+) -> float:
+    """Smallest entry distance (m) of the unit ``rays`` from (ox, oy, oz) into the box of
+    half sizes (hx, hy, hz) centred at (cx, cy, cz), turned by yaw (cos c, sin s) about z:
+    the slab method of :func:`_slab3` per ray; inf when every ray misses."""
+    rx, ry = ox - cx, oy - cy
+    px, py, pz = c * rx + s * ry, -s * rx + c * ry, oz - cz
+    best = INF
+    for dx, dy, dz in rays:
+        near, far = -INF, INF
+        for o, d, h in ((px, c * dx + s * dy, hx), (py, -s * dx + c * dy, hy), (pz, dz, hz)):
+            if abs(d) <= _EPS:
+                if o < -h or o > h:
+                    break
+                continue
+            t1, t2 = (-h - o) / d, (h - o) / d
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > near:
+                near = t1
+            if t2 < far:
+                far = t2
+        else:
+            if near < 0.0:
+                near = 0.0
+            if not far < near and near < best:
+                best = near
+    return best
+
+
+def _cylinder_rays(
+    ox: float,
+    oy: float,
+    oz: float,
+    rays: Sequence[Vec3],
+    cx: float,
+    cy: float,
+    r: float,
+    z0: float,
+    z1: float,
+) -> float:
+    """Smallest entry distance (m) of the unit ``rays`` from (ox, oy, oz) into the vertical
+    cylinder of radius r about (cx, cy) between z0 and z1 (:func:`_ray_cylinder` per
+    ray); inf when every ray misses."""
+    px, py = ox - cx, oy - cy
+    cc = px * px + py * py - r * r
+    za, zb = z0 - oz, z1 - oz
+    inside_z = not (oz < z0 or oz > z1)
+    best = INF
+    for dx, dy, dz in rays:
+        a = dx * dx + dy * dy
+        if a <= _EPS:
+            if cc > 0.0:
+                continue
+            t0, t1 = -INF, INF
+        else:
+            b = px * dx + py * dy
+            disc = b * b - a * cc
+            if disc < 0.0:
+                continue
+            sq = math.sqrt(disc)
+            t0, t1 = (-b - sq) / a, (-b + sq) / a
+        if abs(dz) <= _EPS:
+            if not inside_z:
+                continue
+        else:
+            ta, tb = za / dz, zb / dz
+            if ta > tb:
+                ta, tb = tb, ta
+            if ta > t0:
+                t0 = ta
+            if tb < t1:
+                t1 = tb
+        if t0 < 0.0:
+            t0 = 0.0
+        if not t1 < t0 and t0 < best:
+            best = t0
+    return best
+
+
+def _sphere_rays(
+    ox: float, oy: float, oz: float, rays: Sequence[Vec3], cx: float, cy: float, cz: float, r: float
+) -> float:
+    """Smallest entry distance (m) of the unit ``rays`` from (ox, oy, oz) into the sphere
+    of radius r at (cx, cy, cz) (:func:`_ray_sphere` per ray); inf when every ray misses."""
+    px, py, pz = ox - cx, oy - cy, oz - cz
+    cc = px * px + py * py + pz * pz - r * r
+    best = INF
+    for dx, dy, dz in rays:
+        b = px * dx + py * dy + pz * dz
+        disc = b * b - cc
+        if disc < 0.0:
+            continue
+        sq = math.sqrt(disc)
+        if -b + sq < 0.0:
+            continue
+        t = -b - sq
+        if t < 0.0:
+            t = 0.0
+        if t < best:
+            best = t
+    return best
 
 
 # ------------------------------------------------------------------- load / save
