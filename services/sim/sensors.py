@@ -28,6 +28,7 @@ is raw, in the firmware's units (docs/protocol.md), as a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,11 @@ SONAR_AXES: tuple[tuple[float, float, float], ...] = (
 
 _I16 = 32767
 _NEVER = -math.inf
+
+
+def _clamp(n: int, lo: int, hi: int) -> int:
+    """min(max(n, lo), hi) for integers."""
+    return lo if n < lo else (hi if n > hi else n)
 
 
 def _cone(
@@ -117,6 +123,9 @@ class SensorModel:
         ]
         self.rays_per_sonar = len(self._cones[0])
         self._listen_max = 2.0 * cfg.sonar_max_range_m / cfg.sound_speed_m_s
+        self._mounts = tuple(cfg.sonar_mount_m)
+        self._rho_g = self.rho * plant.gravity_m_s2
+        self._enc_k = cfg.encoder_ppr / (2.0 * math.pi)
 
     # ------------------------------------------------------------------- sonar
     def true_ranges(self, s: State) -> tuple[float, ...]:
@@ -137,7 +146,7 @@ class SensorModel:
         ax = r0[0] * bx + r0[1] * by + r0[2] * bz
         ay = r1[0] * bx + r1[1] * by + r1[2] * bz
         az = r2[0] * bx + r2[1] * by + r2[2] * bz
-        m = self.cfg.sonar_mount_m[k]
+        m = self._mounts[k]
         cone = self._cones[k]
 
         def rays() -> list[tuple[float, float, float]]:
@@ -165,24 +174,29 @@ class SensorModel:
         c = self.cfg
         lost = rng.random() < c.sonar_lost_echo_prob
         noise = rng.standard_normal()
-        if lost or not true_m < c.sonar_max_range_m:
+        max_m = c.sonar_max_range_m
+        if lost or not true_m < max_m:
             return self._listen_max, NO_ECHO
         meas = true_m + noise * (c.sonar_noise_m + c.sonar_noise_rel * true_m)
-        if meas >= c.sonar_max_range_m:
+        if meas >= max_m:
             return self._listen_max, NO_ECHO
-        listen = 2.0 * max(true_m, 0.0) / c.sound_speed_m_s
-        return listen, min(max(round(meas * 1000.0), 0), NO_ECHO - 1)
+        listen = 2.0 * (0.0 if true_m < 0.0 else true_m) / c.sound_speed_m_s
+        mm = round(meas * 1000.0)
+        return listen, NO_ECHO - 1 if mm > NO_ECHO - 1 else (0 if mm < 0 else mm)
 
     def advance_sonars(
-        self, st: SonarState, t: float, true_m: tuple[float, ...], rng: np.random.Generator
+        self, st: SonarState, t: float, true_m: Sequence[float], rng: np.random.Generator
     ) -> SonarState:
         """Complete every ping whose echo is due at or before ``t`` (s) and fire the next
-        ones, in turn F, B, L, R, D, U; ``true_m`` are :meth:`true_ranges` at ``t``."""
+        ones, in turn F, B, L, R, D, U; ``true_m`` are :meth:`true_ranges` at ``t`` (any
+        sequence: the batch runner passes one that casts a sonar's cone on first use)."""
         index, fire_t, due_t, due_mm = st.index, st.fire_t, st.due_t, st.due_mm
-        rng_mm, done = list(st.range_mm), list(st.done_t)
         if due_t == _NEVER:  # nothing in flight yet: fire the first ping
             listen, due_mm = self._ping(true_m[index], rng)
             due_t = fire_t + listen
+        if due_t > t:  # nothing completes before t: only the ping in flight changed
+            return SonarState(index, fire_t, due_t, due_mm, st.range_mm, st.done_t)
+        rng_mm, done = list(st.range_mm), list(st.done_t)
         dead = self.cfg.sonar_dead_time_s
         while due_t <= t:
             rng_mm[index], done[index] = due_mm, due_t
@@ -199,48 +213,46 @@ class SensorModel:
         g = self.plant.gravity_m_s2
         cf, sf = math.cos(s.roll), math.sin(s.roll)
         ct, st = math.cos(s.pitch), math.sin(s.pitch)
-        n = rng.standard_normal(6)
-        f = (
-            s.accel[0] - g * st,
-            s.accel[1] + g * ct * sf,
-            s.accel[2] + g * ct * cf,
-        )
+        # plain floats (the same values) make the arithmetic below cheaper than numpy scalars
+        n0, n1, n2, n3, n4, n5 = rng.standard_normal(6).tolist()
+        ac0, ac1, ac2 = s.accel
         k_a = ACCEL_LSB_PER_G / G0
-        accel = tuple(
-            min(max(round((f[i] + c.accel_noise_m_s2 * n[i]) * k_a), -_I16 - 1), _I16)
-            for i in range(3)
-        )
+        na = c.accel_noise_m_s2
+        lo, hi = -_I16 - 1, _I16
+        a0 = round((ac0 - g * st + na * n0) * k_a)
+        a1 = round((ac1 + g * ct * sf + na * n1) * k_a)
+        a2 = round((ac2 + g * ct * cf + na * n2) * k_a)
         k_g = GYRO_LSB_PER_DEG_S * 180.0 / math.pi
-        rates = (s.p, s.q, s.r)
-        gyro = tuple(
-            min(
-                max(
-                    round((rates[i] + c.gyro_bias_rad_s[i] + c.gyro_noise_rad_s * n[3 + i]) * k_g),
-                    -_I16 - 1,
-                ),
-                _I16,
-            )
-            for i in range(3)
+        b0, b1, b2 = c.gyro_bias_rad_s
+        ng = c.gyro_noise_rad_s
+        g0 = round((s.p + b0 + ng * n3) * k_g)
+        g1 = round((s.q + b1 + ng * n4) * k_g)
+        g2 = round((s.r + b2 + ng * n5) * k_g)
+        return (
+            (_clamp(a0, lo, hi), _clamp(a1, lo, hi), _clamp(a2, lo, hi)),
+            (_clamp(g0, lo, hi), _clamp(g1, lo, hi), _clamp(g2, lo, hi)),
         )
-        return accel, gyro
 
     def pressure(self, s: State, rng: np.random.Generator) -> int:
         """Raw pressure: absolute pressure at the hull centre (Pa), p_atm + rho g depth."""
+        depth = -s.z
         p = (
             self.plant.atmospheric_pressure_pa
-            + self.rho * self.plant.gravity_m_s2 * max(s.depth, 0.0)
+            + self._rho_g * (0.0 if depth < 0.0 else depth)
             + self.cfg.pressure_noise_pa * rng.standard_normal()
         )
-        return min(max(round(p), 0), 0xFFFF_FFFF)
+        return _clamp(round(p), 0, 0xFFFF_FFFF)
 
     def encoders(self, s: State) -> tuple[int, int, int]:
         """Encoder counts floor(phi R / (2 pi)) of the thrust, steer, ballast shafts (i32)."""
-        k = self.cfg.encoder_ppr / (2.0 * math.pi)
-        out = []
-        for phi in s.angle:
-            n = math.floor(phi * k)
-            out.append((n + 0x8000_0000) % 0x1_0000_0000 - 0x8000_0000)
-        return out[0], out[1], out[2]
+        k = self._enc_k
+        p0, p1, p2 = s.angle
+        floor = math.floor
+        return (
+            (floor(p0 * k) + 0x8000_0000) % 0x1_0000_0000 - 0x8000_0000,
+            (floor(p1 * k) + 0x8000_0000) % 0x1_0000_0000 - 0x8000_0000,
+            (floor(p2 * k) + 0x8000_0000) % 0x1_0000_0000 - 0x8000_0000,
+        )
 
     # ------------------------------------------------------------------- frame
     def frame(
@@ -255,8 +267,9 @@ class SensorModel:
         """One SENSORS frame at device time ``t`` (s) from the plant state and the sonars'
         latest readings (advance them to ``t`` first with :meth:`advance_sonars`)."""
         t_ms = math.floor(t * 1000.0 + 1e-6)
+        floor = math.floor
         ages = tuple(
-            NO_ECHO if d == _NEVER else min(max(math.floor((t - d) * 1000.0 + 1e-6), 0), NO_ECHO)
+            NO_ECHO if d == _NEVER else _clamp(floor((t - d) * 1000.0 + 1e-6), 0, NO_ECHO)
             for d in sonar.done_t
         )
         accel, gyro = self.imu(s, rng)
