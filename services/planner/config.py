@@ -17,7 +17,14 @@ from pydantic import Field, field_validator, model_validator
 from services.common.messages import SONARS, Mode, Task
 from services.common.settings import Section
 
-__all__ = ["ChainSection", "FuzzySection", "MissionSection", "PlannerConfig", "SonarLetter"]
+__all__ = [
+    "ChainSection",
+    "DepthHoldSection",
+    "FuzzySection",
+    "MissionSection",
+    "PlannerConfig",
+    "SonarLetter",
+]
 
 SonarLetter = Literal["F", "B", "L", "R", "D", "U"]
 
@@ -139,12 +146,37 @@ class FuzzySection(Section):
     """A rule-base file; None = the built-in default (the source's 21 rules)."""
 
 
+class DepthHoldSection(Section):
+    """Settings of the depth hold (services.planner.depth): the ballast loop on the pressure
+    depth that keeps the captured depth while no vertical task runs. Off by default (the
+    SPEC's rule base alone); on in config/auv0.toml (docs/evaluation.md)."""
+
+    enabled: bool = False
+    """Hold the depth while no vertical task runs (the ballast speed adds to the rules')."""
+    k_p_rad_per_m: float = Field(default=950.0, gt=0.0, allow_inf_nan=False)
+    """k_p: screw angle (water in) per metre of depth error (rad/m); 950 rad is 3 cm of
+    piston on the simulated hull (lead 0.2 mm per turn)."""
+    k_d_rad_s_per_m: float = Field(default=4700.0, ge=0.0, allow_inf_nan=False)
+    """k_d: screw angle per m/s of depth rate (rad s/m): the damping."""
+    k_i_rad_per_m_s: float = Field(default=50.0, ge=0.0, allow_inf_nan=False)
+    """k_i: integral gain (rad per m s): trims out the buoyancy the capture did not know."""
+    i_max_rad: float = Field(default=1500.0, ge=0.0, allow_inf_nan=False)
+    """Bound of the integral term (rad)."""
+    k_pos_per_s: float = Field(default=2.0, gt=0.0, allow_inf_nan=False)
+    """k_pos: ballast shaft speed per radian of screw-angle error (1/s)."""
+    max_ballast_rad_s: float = Field(default=30.0, gt=0.0, allow_inf_nan=False)
+    """omega_max: the largest ballast speed the hold commands (rad/s)."""
+    rate_filter_s: float = Field(default=1.0, gt=0.0, allow_inf_nan=False)
+    """tau: time constant of the fading-memory filter on the depth (s)."""
+
+
 class PlannerConfig(Section):
     """All settings of the planner service."""
 
     chain: ChainSection = Field(default_factory=lambda: ChainSection())
     mission: MissionSection = Field(default_factory=lambda: MissionSection())
     fuzzy: FuzzySection = Field(default_factory=lambda: FuzzySection())
+    depth_hold: DepthHoldSection = Field(default_factory=lambda: DepthHoldSection())
     rate_hz: float = Field(default=50.0, gt=0.0, allow_inf_nan=False)
     """Control rate (Hz): one chain step and one fuzzy evaluation per cycle."""
 

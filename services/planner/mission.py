@@ -48,6 +48,7 @@ import numpy as np
 
 from services.common.messages import SONARS, STATES
 from services.planner.config import PlannerConfig
+from services.planner.depth import DepthHold
 from services.planner.hmc import MarkovPredictor, Ranges
 
 __all__ = ["MODES", "Mission", "MissionOutput"]
@@ -120,6 +121,8 @@ class _Latch:
 # The sonar in the way of each task that has one, and the escape reason it gives.
 _WAY = {"F": ("F", "front_blocked"), "B": ("B", "back_blocked")}
 _WAY_VERTICAL = {"D": ("D", "down_blocked"), "U": ("U", "up_blocked")}
+_VERTICAL = ("D", "U")
+_VERTICAL_ESCAPES = ("bottom_close", "surface_close", "down_blocked", "up_blocked")
 
 
 class Mission:
@@ -170,6 +173,8 @@ class Mission:
         self._vert_task = "U"
         self._phase = "mission"
         self.predictor.nominal = m.nominal
+        self.depth_hold = DepthHold(cfg.depth_hold)
+        self._last_out: MissionOutput | None = None
 
     @classmethod
     def from_config(cls, cfg: PlannerConfig) -> Mission:
@@ -317,4 +322,22 @@ class Mission:
             mp.beta = beta
         q = mp.step(ranges, dt=dt if self._rate_independent else None)
         most, second = mp.most_likely()
-        return MissionOutput(q, most, second, nominal, self._mode, reason, self._phase)
+        out = MissionOutput(q, most, second, nominal, self._mode, reason, self._phase)
+        self._last_out = out
+        return out
+
+    def hold_ballast(self, depth_m: float, ballast_speed_rad_s: float, t_s: float) -> float:
+        """The depth hold's ballast speed (rad/s, negative sinks) for this cycle, from the
+        depth (m) and the ballast shaft's measured speed (rad/s), to add to
+        the fuzzy controller's: it holds while the mode is "auto" and the last
+        :meth:`update` asked for no vertical motion (neither the nominal nor the most
+        likely task is D or U, and no bottom/surface escape), and lets go otherwise."""
+        o = self._last_out
+        hold = (
+            o is not None
+            and o.mode == "auto"
+            and o.most not in _VERTICAL
+            and o.nominal not in _VERTICAL
+            and o.escape not in _VERTICAL_ESCAPES
+        )
+        return self.depth_hold.ballast(depth_m, ballast_speed_rad_s, t_s, hold)

@@ -42,6 +42,8 @@ def plan(
         yaw_rate=st.rates_rad_s[2],
         pitch_rate=-st.rates_rad_s[1],
     )
+    if mission.depth_hold.enabled:
+        ballast += mission.hold_ballast(st.depth_m, st.motor_speed_rad_s[2], st.t_s)
     trace = {"seq": st.seq, "t_ms": st.t_ms, "rx_ns": st.rx_ns}
     mode = cast(Mode, out.mode)
     cmd = PlannerCommand(**trace, thrust=thrust, steer=steer, ballast=ballast, mode=mode)
