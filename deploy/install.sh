@@ -96,6 +96,12 @@ elif [ ! -e "$CONF/auv0.toml" ]; then
   chmod 0640 "$CONF/auv0.toml"
   say "wrote an empty $CONF/auv0.toml (defaults)"
 fi
+# the rule-base files the robot file names (rules = "rules-auv0.toml"), next to it
+for rules in "$SRC"/config/rules-*.toml; do
+  if [ -f "$rules" ]; then
+    install_new "$rules" "$CONF/$(basename "$rules")" 0640
+  fi
+done
 install_new "$SRC/deploy/zenoh/router.json5" "$CONF/zenoh/router.json5" 0640
 install_new "$SRC/deploy/zenoh/router-tls-acl.json5" "$CONF/zenoh/router-tls-acl.json5" 0640
 

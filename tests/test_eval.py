@@ -102,7 +102,9 @@ def test_open_water_has_no_avoidance_and_full_forward_time() -> None:
     assert not m.contact
     assert m.manoeuvres == 0
     assert m.time_in_state_s["F"] == pytest.approx(40.0, abs=0.05)
-    assert 8.0 < m.path_m < 12.0  # ~0.27 m/s top speed
+    # ~0.27 m/s top speed; the tuned rules' weakly fired counter-steer rules (yaw-rate
+    # noise) average their gentler fast+ thrust in (inverse method): ~4 % less
+    assert 7.5 < m.path_m < 12.0
     assert m.stuck_s == 0.0
 
 

@@ -501,18 +501,32 @@ def _draw_world(ax: Any, w: World) -> None:
 # ------------------------------------------------------------------------- tuning
 TUNE_BASE: dict[str, Any] = {
     "chain": {"lam": {"D": 0.01, "U": 0.01}},
-    "mission": {"echo_hold_s": 0.3},
+    "mission": {"echo_hold_s": 0.3, "escape_back_m": 0.6, "escape_vertical_m": 0.3},
 }
 """Settings every tuning candidate shares: the bottom and surface must not drive the chain
-(lambda_D = lambda_U = 0.01/m) and lost echoes are held for 0.3 s (docs/evaluation.md)."""
+(lambda_D = lambda_U = 0.01/m), lost echoes are held for 0.3 s, a front under 0.6 m backs
+off first and the bottom/surface push starts at 0.3 m (the earlier rounds' choices,
+docs/evaluation.md)."""
 
-TUNE_GRID: dict[str, tuple[float, ...]] = {
-    "mission.escape_back_m": (0.0, 0.6),
-    "mission.return_until_q": (0.5, 0.9),
-    "mission.escape_vertical_m": (0.3, 0.45),
+TUNED_RULES = ROBOT_CONFIG.parent / "rules-auv0.toml"
+"""The tuned rule base (yaw sets scaled, counter-steer rules) that config/auv0.toml names."""
+
+TUNE_GRID: dict[str, tuple[Any, ...]] = {
+    "mission.return_until_q": (0.5, 0.8),
+    "depth_hold.enabled": (False, True),
+    "fuzzy.rules": (None, str(TUNED_RULES)),
 }
 """The search space of ``auv eval --tune`` (every combination is tried, ranked by
-:func:`rank`); ``chain.lam_horizontal`` would set lambda of F, B, L, R (1/m)."""
+:func:`rank`); ``chain.lam_horizontal`` would set lambda of F, B, L, R (1/m). A rules
+value is a rule-base file (None: the SPEC's 21 rules)."""
+
+
+def _label(v: Any) -> str:
+    if isinstance(v, str):
+        return Path(v).name
+    if v is None or isinstance(v, bool):
+        return str(v)
+    return f"{v:g}"
 
 
 def tune_candidates() -> list[tuple[str, dict[str, Any]]]:
@@ -530,7 +544,10 @@ def tune_candidates() -> list[tuple[str, dict[str, Any]]]:
                 d.setdefault(sec, {}).setdefault("lam", {}).update(dict.fromkeys("FBLR", v))
             else:
                 d.setdefault(sec, {})[key] = v
-        label = " ".join(f"{k.split('.')[1]}={v:g}" for k, v in zip(keys, values, strict=True))
+        label = " ".join(
+            f"{sec if key == 'enabled' else key}={_label(v)}"
+            for (sec, key), v in zip((k.split(".") for k in keys), values, strict=True)
+        )
         out.append((label, d))
     return out
 
