@@ -373,6 +373,34 @@ def test_may_contact_clear_at_the_start() -> None:
         assert w.may_contact(x, y, -w.depth + 0.1, 0.25)  # in the bottom
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 500), st.floats(0.002, 0.03))
+def test_hull_contacts_with_free_ball_equal_brute_force(seed: int, stride: float) -> None:
+    """A random walk through a course (steps of ``stride`` m, turning): the collision
+    test with its free-ball cache finds exactly what testing every hull sphere finds."""
+    world = generate_course(seed)
+    cfg = PlantConfig()
+    plant = Plant(cfg, world)
+    rng = np.random.default_rng(seed)
+    x, y, z, yaw = world.start
+    p = world.spec.pool
+    hits = 0
+    for _ in range(400):
+        yaw += float(rng.normal(0.0, 0.3))
+        x = min(max(x + stride * math.cos(yaw), -p.length / 2), p.length / 2)
+        y = min(max(y + stride * math.sin(yaw), -p.width / 2), p.width / 2)
+        z = min(max(z + float(rng.normal(0.0, stride)), -p.depth), 0.0)
+        fx, fy = math.cos(yaw), math.sin(yaw)
+        want: dict[str, tuple[float, float, float, float]] = {}
+        for off in plant.hull_offsets:
+            for h in world.contacts(x + fx * off, y + fy * off, z, cfg.hull_radius_m):
+                if h.name not in want or h.depth > want[h.name][3]:
+                    want[h.name] = (h.nx, h.ny, h.nz, h.depth)
+        assert plant._hull_contacts(x, y, z, fx, fy, 0.0) == want
+        hits += bool(want)
+    assert hits < 400  # the walk is not stuck in a wall throughout
+
+
 def test_plant_caches_dt_terms_per_dt() -> None:
     """Two step sizes in turn give what each gives alone (the dt cache follows dt)."""
     plant = Plant(PlantConfig(), None)

@@ -41,6 +41,13 @@ from services.sim.world import World
 
 Triple = tuple[float, float, float]
 
+PROBE_M = 0.05
+"""The collision test's free ball (Plant._hull_contacts) is re-probed once the hull centre
+has moved this far (m) from the last probe, so a hull hovering near a surface costs one
+clearance evaluation per 5 cm, not one per step."""
+FREE_BALL_MARGIN_M = 1e-6
+"""Margin (m) taken off the free ball's radius: far above the rounding of the distances."""
+
 
 class State(NamedTuple):
     """The plant's state at time ``t`` (s); frames and units in the module docstring.
@@ -120,6 +127,8 @@ class Plant:
         self._neg_steer_coeff = -c.steer_coeff_n_m_s2
         self._dt = math.nan
         self._dt_terms = (0.0, 0.0, 0.0, 0.0)
+        # centre x, y, z, squared free radius, squared probe radius (see _hull_contacts)
+        self._free_ball = (0.0, 0.0, 0.0, -1.0, -1.0)
         # The coefficients step() reads, as one tuple (a tuple unpack is several times
         # cheaper than as many attribute reads of a pydantic model); order as unpacked there.
         self._coeffs = (
@@ -172,7 +181,25 @@ class Plant:
         world = (fx, fy, fz)): name -> (normal x, y, z, depth)."""
         world = self.world
         assert world is not None
-        if not world.may_contact(x, y, z, self._bound) or not world.contacts(x, y, z, self._bound):
+        bound = self._bound
+        # A free ball, where the whole hull (within ``bound`` of its centre) cannot touch
+        # anything: skip the tests while the centre stays inside it. It is a cache only
+        # (what step returns never depends on it): re-probed with World.clearance once
+        # the centre has moved PROBE_M from where it was last probed.
+        bx, by, bz, free2, probe2 = self._free_ball
+        ex, ey, ez = x - bx, y - by, z - bz
+        e2 = ex * ex + ey * ey + ez * ez
+        if e2 < free2:
+            return {}
+        if e2 >= probe2:
+            gap, _ = world.clearance(x, y, z, bound)
+            free = gap - FREE_BALL_MARGIN_M
+            free2 = free * free if free > 0.0 else -1.0
+            probe = free if free > PROBE_M else PROBE_M
+            self._free_ball = (x, y, z, free2, probe * probe)
+            if free > 0.0:
+                return {}
+        if not world.may_contact(x, y, z, bound) or not world.contacts(x, y, z, bound):
             return {}
         out: dict[str, tuple[float, float, float, float]] = {}
         rad = self.cfg.hull_radius_m
@@ -279,7 +306,7 @@ class Plant:
             iy,
             thrust_arm,
         ) = self._coeffs
-        a, fill_decay, den_p, den_q = self._step_terms(dt)
+        a, fill_decay, den_p, den_q = self._dt_terms if dt == self._dt else self._step_terms(dt)
         depth = -s.z
         dpos = 0.0 if depth < 0.0 else depth  # max(depth, 0)
         # Motors: exact first-order lag toward the (depth-derated, clamped) command.

@@ -39,6 +39,9 @@ INF = math.inf
 _EPS = 1e-12
 _ConeFn = Callable[..., float]
 """fn(ox, oy, oz, rays, *shape) -> nearest entry distance of the rays into the shape."""
+ConeTarget = tuple[str, float, float, float, float, _ConeFn, tuple[float, ...]]
+"""An obstacle as the cone casts see it: name, bounding sphere centre x, y, z and radius
+(m), its ray-bundle function and that function's shape parameters."""
 
 
 class _Model(BaseModel):
@@ -190,10 +193,17 @@ class World:
         self._sphs = [(n, *s.center, s.radius) for s, n in zip(spec.sphere, names[2], strict=True)]
         self.obstacle_names: tuple[str, ...] = (*names[0], *names[1], *names[2])
         self._obstacles = self._scalar_obstacles()
+        self.cone_targets: tuple[ConeTarget, ...] = tuple(self._obstacles)
+        """Every obstacle as :meth:`cone_cast` sees it (filter them for its ``obstacles``)."""
         # the bounding tests of contacts(), without the names and shapes it needs on a hit
         self._box_bounds = [(cx, cy, cz, br) for _, cx, cy, cz, _, _, _, _, _, br in self._boxes]
         self._cyl_bounds = [(cx, cy, r, z0, z1) for _, cx, cy, r, z0, z1 in self._cyls]
         self._sph_bounds = [(cx, cy, cz, r) for _, cx, cy, cz, r in self._sphs]
+        self._cone_angles = (math.nan, math.nan)  # cone_cast's cache of its angles' trig
+        self._cone_trig = (1.0, 0.0, 1.0)
+        self._cyl_shapes = [
+            (n, cx, cy, r, (z0 + z1) / 2, (z1 - z0) / 2) for n, cx, cy, r, z0, z1 in self._cyls
+        ]
         self._arrays()
         self._check()
 
@@ -219,13 +229,11 @@ class World:
                 dst.append(name)
         return out
 
-    def _scalar_obstacles(
-        self,
-    ) -> list[tuple[str, float, float, float, float, _ConeFn, tuple[float, ...]]]:
+    def _scalar_obstacles(self) -> list[ConeTarget]:
         """Each obstacle's name, bounding sphere (centre, radius), and the function that
         casts a bundle of rays at it (:func:`_box_rays`, :func:`_cylinder_rays`,
         :func:`_sphere_rays`) with its shape parameters."""
-        out: list[tuple[str, float, float, float, float, _ConeFn, tuple[float, ...]]] = []
+        out: list[ConeTarget] = []
         for name, cx, cy, cz, c, s, hx, hy, hz, br in self._boxes:
             out.append((name, cx, cy, cz, br, _box_rays, (cx, cy, cz, c, s, hx, hy, hz)))
         for name, cx, cy, r, z0, z1 in self._cyls:
@@ -387,6 +395,7 @@ class World:
         half_angle: float,
         max_range: float,
         max_incidence: float,
+        obstacles: Sequence[ConeTarget] | None = None,
     ) -> tuple[float, str]:
         """Distance (m) from ``origin`` to the nearest surface inside a cone (a sonar's beam)
         of ``half_angle`` (rad) around the unit ``axis``, and its name; (inf, '') if nothing
@@ -400,31 +409,63 @@ class World:
         (d = perpendicular distance). An origin inside a wall or the bottom gives 0; one at
         or above the surface hears no echo from the surface. Obstacles scatter: they are
         sampled by the unit world-frame rays that ``rays()`` returns (the axis and rings
-        inside the cone; called only when a bounding sphere falls in the cone)."""
+        inside the cone; called only when a bounding sphere falls in the cone).
+        ``obstacles`` (a subset of :attr:`cone_targets`, in their order) restricts the
+        obstacles tested; when it holds every obstacle whose bounding sphere meets the cone
+        within ``max_range`` (SensorModel.beam_obstacles) the result is the same."""
         ox, oy, oz = origin
         ax, ay, az = axis
-        ca, sa = math.cos(half_angle), math.sin(half_angle)
-        ci = math.cos(max_incidence)
+        if (half_angle, max_incidence) != self._cone_angles:
+            self._cone_trig = (
+                math.cos(half_angle),
+                math.sin(half_angle),
+                math.cos(max_incidence),
+            )
+            self._cone_angles = (half_angle, max_incidence)
+        ca, sa, ci = self._cone_trig
         dx0, dy0 = ox - self._ox, oy - self._oy  # to_pool(ox, oy), inlined
         c, s = self._pc, self._ps
         lx, ly = c * dx0 + s * dy0, -s * dx0 + c * dy0
-        best, what = INF, ""
-        # (distance to the face, cos of the angle between the axis and the face's outward
-        # normal = -inward), for +x, -x, +y, -y walls, bottom, surface.
+        # Distance to each face (+x, -x, +y, -y walls, bottom, surface) and the cos of the
+        # angle between the axis and its outward normal (= -inward).
+        d_px, d_mx, d_py, d_my = self._hl - lx, self._hl + lx, self._hw - ly, self._hw + ly
+        d_b = self.depth + oz
         axp = c * ax + s * ay
         ayp = -s * ax + c * ay
-        for d, cg, name in (
-            (self._hl - lx, axp, "wall +x"),
-            (self._hl + lx, -axp, "wall -x"),
-            (self._hw - ly, ayp, "wall +y"),
-            (self._hw + ly, -ayp, "wall -y"),
-            (self.depth + oz, -az, "bottom"),
-            (-oz, az, "surface"),
-        ):
-            if d <= 0.0:
-                if name == "surface":
-                    continue
-                return 0.0, name
+        # an origin inside a wall or the bottom: 0, the first such face in that order
+        if d_px <= 0.0 or d_mx <= 0.0 or d_py <= 0.0 or d_my <= 0.0 or d_b <= 0.0:
+            for d, name in (
+                (d_px, "wall +x"),
+                (d_mx, "wall -x"),
+                (d_py, "wall +y"),
+                (d_my, "wall -y"),
+                (d_b, "bottom"),
+            ):
+                if d <= 0.0:
+                    return 0.0, name
+        faces: tuple[tuple[float, float, str], ...]
+        if sa < ci:
+            # A face behind the cone's axis (cg <= 0) is seen at cos_off <= sin(half_angle),
+            # also in floating point, below cos(max_incidence): it never echoes. Of each
+            # opposite pair only the one the axis points toward is left (order kept).
+            faces = (
+                (d_px, axp, "wall +x") if axp > 0.0 else (d_mx, -axp, "wall -x"),
+                (d_py, ayp, "wall +y") if ayp > 0.0 else (d_my, -ayp, "wall -y"),
+                (d_b, -az, "bottom") if az < 0.0 else (-oz, az, "surface"),
+            )
+        else:
+            faces = (
+                (d_px, axp, "wall +x"),
+                (d_mx, -axp, "wall -x"),
+                (d_py, ayp, "wall +y"),
+                (d_my, -ayp, "wall -y"),
+                (d_b, -az, "bottom"),
+                (-oz, az, "surface"),
+            )
+        best, what = INF, ""
+        for d, cg, name in faces:
+            if d <= 0.0:  # only the surface is left: at or above it, no echo from it
+                continue
             if cg >= ca:
                 t = d
             else:
@@ -437,7 +478,9 @@ class World:
                 best, what = t, name
         limit = max_range if max_range < best else best
         world_rays: Sequence[Vec3] | None = None
-        for name, bx, by, bz, br, cast, shape in self._obstacles:
+        for name, bx, by, bz, br, cast, shape in (
+            self._obstacles if obstacles is None else obstacles
+        ):
             vx, vy, vz = bx - ox, by - oy, bz - oz
             dist = math.sqrt(vx * vx + vy * vy + vz * vz)
             if dist - br >= limit:
@@ -654,15 +697,21 @@ class World:
         self, x: float, y: float, z: float, radius: float, include_pool: bool = True
     ) -> tuple[float, str]:
         """Gap (m) between a sphere of ``radius`` at (x, y, z) and the nearest surface
-        (walls, bottom, obstacles; not the water surface) and its name; negative = overlap."""
+        (walls, bottom, obstacles; not the water surface) and its name; negative = overlap.
+
+        Signed distances: box |q|_+ + min(max(q), 0) with q = |p| - h in its own frame;
+        vertical cylinder hypot(q_r+, q_z+) + min(max(q_r, q_z), 0); sphere |p| - r."""
         best, what = INF, ""
         if include_pool:
-            lx, ly = self.to_pool(x, y)
+            dx, dy = x - self._ox, y - self._oy
+            c, s = self._pc, self._ps
+            lx, ly = c * dx + s * dy, -s * dx + c * dy
+            hl, hw = self._hl, self._hw
             for gap, n in (
-                (self._hl - lx, "wall +x"),
-                (self._hl + lx, "wall -x"),
-                (self._hw - ly, "wall +y"),
-                (self._hw + ly, "wall -y"),
+                (hl - lx, "wall +x"),
+                (hl + lx, "wall -x"),
+                (hw - ly, "wall +y"),
+                (hw + ly, "wall -y"),
                 (self.depth + z, "bottom"),
             ):
                 if gap < best:
@@ -671,14 +720,24 @@ class World:
             rx, ry, rz = x - cx, y - cy, z - cz
             px, py = c * rx + s * ry, -s * rx + c * ry
             qx, qy, qz = abs(px) - hx, abs(py) - hy, abs(rz) - hz
-            outside = math.sqrt(max(qx, 0.0) ** 2 + max(qy, 0.0) ** 2 + max(qz, 0.0) ** 2)
-            sd = outside + min(max(qx, qy, qz), 0.0)
+            ox = 0.0 if qx < 0.0 else qx
+            oy = 0.0 if qy < 0.0 else qy
+            oz = 0.0 if qz < 0.0 else qz
+            inner = qx
+            if qy > inner:
+                inner = qy
+            if qz > inner:
+                inner = qz
+            sd = math.sqrt(ox**2 + oy**2 + oz**2) + (0.0 if inner > 0.0 else inner)
             if sd < best:
                 best, what = sd, name
-        for name, cx, cy, r, z0, z1 in self._cyls:
+        for name, cx, cy, r, z_mid, z_half in self._cyl_shapes:
             qr = math.hypot(x - cx, y - cy) - r
-            qz = abs(z - (z0 + z1) / 2) - (z1 - z0) / 2
-            sd = math.hypot(max(qr, 0.0), max(qz, 0.0)) + min(max(qr, qz), 0.0)
+            qz = abs(z - z_mid) - z_half
+            inner = qz if qz > qr else qr
+            sd = math.hypot(0.0 if qr < 0.0 else qr, 0.0 if qz < 0.0 else qz) + (
+                0.0 if inner > 0.0 else inner
+            )
             if sd < best:
                 best, what = sd, name
         for name, cx, cy, cz, r in self._sphs:
@@ -814,26 +873,50 @@ def _box_rays(
     the slab method of :func:`_slab3` per ray; inf when every ray misses."""
     rx, ry = ox - cx, oy - cy
     px, py, pz = c * rx + s * ry, -s * rx + c * ry, oz - cz
+    # the slab bounds -h - o and h - o of each axis, shared by every ray
+    lo_x, hi_x, lo_y, hi_y, lo_z, hi_z = -hx - px, hx - px, -hy - py, hy - py, -hz - pz, hz - pz
+    in_x = not (px < -hx or px > hx)
+    in_y = not (py < -hy or py > hy)
+    in_z = not (pz < -hz or pz > hz)
     best = INF
     for dx, dy, dz in rays:
         near, far = -INF, INF
-        for o, d, h in ((px, c * dx + s * dy, hx), (py, -s * dx + c * dy, hy), (pz, dz, hz)):
-            if abs(d) <= _EPS:
-                if o < -h or o > h:
-                    break
+        d = c * dx + s * dy
+        if abs(d) <= _EPS:
+            if not in_x:
                 continue
-            t1, t2 = (-h - o) / d, (h - o) / d
+        else:
+            t1, t2 = lo_x / d, hi_x / d
+            if t1 > t2:
+                t1, t2 = t2, t1
+            near, far = t1, t2  # max(-inf, t1), min(inf, t2)
+        d = -s * dx + c * dy
+        if abs(d) <= _EPS:
+            if not in_y:
+                continue
+        else:
+            t1, t2 = lo_y / d, hi_y / d
             if t1 > t2:
                 t1, t2 = t2, t1
             if t1 > near:
                 near = t1
             if t2 < far:
                 far = t2
+        if abs(dz) <= _EPS:
+            if not in_z:
+                continue
         else:
-            if near < 0.0:
-                near = 0.0
-            if not far < near and near < best:
-                best = near
+            t1, t2 = lo_z / dz, hi_z / dz
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > near:
+                near = t1
+            if t2 < far:
+                far = t2
+        if near < 0.0:
+            near = 0.0
+        if not far < near and near < best:
+            best = near
     return best
 
 
