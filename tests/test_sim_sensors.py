@@ -8,12 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from services.bridge.protocol import NO_ECHO, Sensors
 from services.sim.config import PlantConfig, SensorConfig
-from services.sim.physics import Plant, State
-from services.sim.sensors import G0, SensorModel, SonarState
-from services.sim.world import World, load_world
+from services.sim.physics import Plant, State, rotation
+from services.sim.sensors import G0, SONAR_AXES, SensorModel, SonarState
+from services.sim.world import World, generate_course, load_world
 
 WORLDS = Path(__file__).resolve().parents[1] / "services" / "sim" / "worlds"
 
@@ -139,3 +141,96 @@ def test_seeded_runs_repeat_and_seeds_differ() -> None:
     c = frames(model, s, 100, seed=12)
     assert a == b
     assert a != c
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(0, 300),
+    st.floats(-1.0, 1.0),
+    st.floats(-1.0, 1.0),
+    st.floats(0.05, 0.95),
+    st.floats(-math.pi, math.pi),
+    st.floats(-0.3, 0.3),
+    st.floats(-0.3, 0.3),
+    st.floats(0.0, 1.0),
+)
+def test_beam_obstacles_leave_every_range_unchanged(
+    seed: int, fx: float, fy: float, fz: float, yaw: float, roll: float, pitch: float, near: float
+) -> None:
+    """The per-frame obstacle lists only spare work: each sonar's cone cast gives the very
+    same range with its list as with every obstacle (poses all over generated courses,
+    half of them within 1.5 m of an obstacle, any heading, tilted up to 0.3 rad)."""
+    world = generate_course(seed)
+    p = world.spec.pool
+    x, y, z = fx * p.length / 2.2, fy * p.width / 2.2, -fz * p.depth
+    if seed % 2:
+        cx, cy, _cz = world.cone_targets[seed % len(world.cone_targets)][1:4]
+        x, y = cx + 1.5 * near * math.cos(yaw + 2.0), cy + 1.5 * near * math.sin(yaw + 2.0)
+    s = State(x=x, y=y, z=z, roll=roll, pitch=pitch, yaw=yaw)
+    model = SensorModel(SensorConfig(), PlantConfig(), world)
+    rot = rotation(roll, pitch, yaw)
+    beams = model.beam_obstacles(s, rot)
+    assert beams is not None
+    for k in range(6):
+        assert model.true_range(s, k, rot, beams[k]) == model.true_range(s, k, rot, None)
+        assert len(beams[k]) <= len(world.cone_targets)
+
+
+def test_beam_obstacles_keep_what_is_ahead_and_drop_what_is_behind() -> None:
+    world = World.from_dict(
+        {
+            "pool": {"length": 20.0, "width": 10.0, "depth": 3.0},
+            "start": {"position": [0.0, 0.0, -1.5]},
+            "sphere": [
+                {"name": "ahead", "center": [2.0, 0.0, -1.5], "radius": 0.2},
+                {"name": "left", "center": [0.0, 2.0, -1.5], "radius": 0.2},
+                {"name": "far", "center": [9.0, 4.0, -1.5], "radius": 0.2},
+            ],
+        }
+    )
+    model = SensorModel(SensorConfig(), PlantConfig(), world)
+    s = State(z=-1.5)
+    beams = model.beam_obstacles(s, rotation(0.0, 0.0, 0.0))
+    assert beams is not None
+    names = [[ob[0] for ob in b] for b in beams]
+    assert names == [["ahead"], [], ["left"], [], [], []]  # F, B, L, R, D, U
+    assert model.true_range(s, 0) == pytest.approx(2.0 - 0.25 - 0.2, abs=1e-9)  # mount 0.25
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(0.4, 4.0),
+    st.floats(0.05, 0.4),
+    st.floats(-0.15, 0.08),
+    st.floats(-math.pi, math.pi),
+    st.integers(0, 5),
+)
+def test_beam_obstacles_exact_at_the_edge_of_a_cone(
+    dist: float, radius: float, edge: float, azimuth: float, k: int
+) -> None:
+    """A buoy placed around the edge of sonar k's cone (its centre at the half-angle plus
+    asin(r / d) + ``edge`` rad off the axis, seen from the sonar): kept in the sonar's list
+    whenever a ray of the cone can reach it, so the range is the same with the list."""
+    cfg = SensorConfig()
+    alpha = math.radians(cfg.sonar_half_angle_deg)
+    theta = max(alpha + math.asin(min(radius / dist, 1.0)) + edge, 0.0)
+    axis = np.array(SONAR_AXES[k])
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(axis, helper)
+    e2 = np.cross(axis, e1)
+    d = math.cos(theta) * axis + math.sin(theta) * (math.cos(azimuth) * e1 + math.sin(azimuth) * e2)
+    origin = np.array([0.0, 0.0, -5.0]) + cfg.sonar_mount_m[k] * axis
+    c = origin + dist * d
+    world = World.from_dict(
+        {
+            "pool": {"length": 30.0, "width": 30.0, "depth": 10.0},
+            "start": {"position": [-14.0, -14.0, -5.0]},  # the pose below is elsewhere
+            "sphere": [{"name": "buoy", "center": [float(v) for v in c], "radius": radius}],
+        }
+    )
+    model = SensorModel(cfg, PlantConfig(), world)
+    s = State(z=-5.0)
+    rot = rotation(0.0, 0.0, 0.0)
+    beams = model.beam_obstacles(s, rot)
+    assert beams is not None
+    assert model.true_range(s, k, rot, beams[k]) == model.true_range(s, k, rot, None)

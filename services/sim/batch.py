@@ -46,7 +46,7 @@ from services.sensing.estimator import StateEstimator
 from services.sim.device import SimulatedArduino
 from services.sim.physics import State, rotation
 from services.sim.sensors import SensorModel
-from services.sim.world import World
+from services.sim.world import ConeTarget, World
 
 __all__ = [
     "Controller",
@@ -152,16 +152,17 @@ class LazyRanges:
     ``SensorModel.advance_sonars`` reads only the sonars that fire before the frame time
     (3-6 of the 6 per 20 ms frame), so the cone casts of the others are skipped. Each
     value is the same computation as :meth:`SensorModel.true_ranges` (the sonar's axis in
-    the world, its mounting point, ``World.cone_cast`` with the model's own rays); the
-    tests check that both agree exactly.
+    the world, its mounting point, ``World.cone_cast`` with the model's own rays and the
+    frame's :meth:`SensorModel.beam_obstacles`); the tests check that both agree exactly.
     """
 
-    __slots__ = ("_m", "_rot", "_s", "_vals")
+    __slots__ = ("_beams", "_m", "_rot", "_s", "_vals")
 
     def __init__(self, model: SensorModel, s: State) -> None:
         self._m = model
         self._s = s
         self._rot = rotation(s.roll, s.pitch, s.yaw)
+        self._beams: list[list[ConeTarget]] | None = None
         self._vals: list[float | None] = [None] * 6
 
     def __len__(self) -> int:
@@ -174,7 +175,10 @@ class LazyRanges:
         return v
 
     def _compute(self, k: int) -> float:
-        return self._m.true_range(self._s, k, self._rot)
+        beams = self._beams
+        if beams is None:
+            beams = self._beams = self._m.beam_obstacles(self._s, self._rot)
+        return self._m.true_range(self._s, k, self._rot, beams[k] if beams is not None else None)
 
 
 def run_course(
@@ -213,12 +217,18 @@ def run_course(
     hull_r = plant.cfg.hull_radius_m
     hull_hl = plant.cfg.hull_half_length_m
 
-    t_a = np.empty(frames)
-    x_a, y_a, z_a = np.empty(frames), np.empty(frames), np.empty(frames)
-    yaw_a, clr_a, dep_a = np.empty(frames), np.empty(frames), np.empty(frames)
-    task_a = np.zeros(frames, dtype=np.int8)
-    nom_a = np.zeros(frames, dtype=np.int8)
-    esc_a = np.zeros(frames, dtype=bool)
+    # per-frame records in plain lists (appending a float is cheaper than storing it into
+    # a numpy array element by element); turned into arrays once at the end
+    t_l: list[float] = []
+    x_l: list[float] = []
+    y_l: list[float] = []
+    z_l: list[float] = []
+    yaw_l: list[float] = []
+    clr_l: list[float] = []
+    dep_l: list[float] = []
+    task_l: list[int] = []
+    nom_l: list[int] = []
+    esc_l: list[bool] = []
     contacts: list[tuple[float, str]] = []
 
     def top(s_z: float, pitch: float) -> float:
@@ -230,24 +240,25 @@ def run_course(
     submerged = top(state.z, state.pitch) < 0.0
     cmd = (0.0, 0.0, 0.0)
     seq = 0
-    n = 0
+    step, sin = plant.step, math.sin
+    advance, sensor_frame, estimate = sm.advance_sonars, sm.frame, est.update
+    task_index = _TASK_INDEX
     wall0 = time.perf_counter()
     for n in range(frames):
         # physics up to this frame's time under the command in force
         for _ in range(steps_per_frame):
-            state = plant.step(state, cmd, dt)
+            state = step(state, cmd, dt)
             if state.contact:
                 contacts.extend((state.t, c) for c in state.contact)
-            h = top(state.z, state.pitch)
-            if h < 0.0:
+            if state.z + hull_r + abs(sin(state.pitch)) * hull_hl < 0.0:  # top() < 0
                 submerged = True
             elif submerged:
                 contacts.append((state.t, SURFACE))
         t = (n + 1) * period_us / 1e6
-        sonar = sm.advance_sonars(sonar, t, LazyRanges(sm, state), rng)  # type: ignore[arg-type]
-        frame = sm.frame(state, sonar, seq, t, dev.flags, rng)
+        sonar = advance(sonar, t, LazyRanges(sm, state), rng)
+        frame = sensor_frame(state, sonar, seq, t, dev.flags, rng)
         seq = (seq + 1) & 0xFFFF
-        st = est.update(sensor_message(frame, 0))
+        st = estimate(sensor_message(frame, 0))
         pcmd, pred = controller(st)
         res = arbitrate(
             act,
@@ -271,30 +282,35 @@ def run_course(
             # nothing closes in faster than max_closing_m_s: far from everything the next
             # exact evaluation can wait; near anything it runs every frame
             skip = max(0, int((gap - CLEARANCE_EXACT_M) / (MAX_CLOSING_M_S * period_s)))
-        t_a[n], x_a[n], y_a[n], z_a[n], yaw_a[n] = t, state.x, state.y, state.z, state.yaw
-        clr_a[n], dep_a[n] = gap, st.depth_m
-        task_a[n] = _TASK_INDEX[pred.most]
-        nom_a[n] = _TASK_INDEX[pred.nominal]
-        esc_a[n] = bool(pred.escape)
+        t_l.append(t)
+        x_l.append(state.x)
+        y_l.append(state.y)
+        z_l.append(state.z)
+        yaw_l.append(state.yaw)
+        clr_l.append(gap)
+        dep_l.append(st.depth_m)
+        task_l.append(task_index[pred.most])
+        nom_l.append(task_index[pred.nominal])
+        esc_l.append(bool(pred.escape))
         if stop_on_contact and contacts:
             break
     wall = time.perf_counter() - wall0
-    m = n + 1 if frames else 0
+    m = len(t_l)
     p = world.spec.pool
     return RunResult(
         course=world.source,
         controller=controller.name,
         duration_s=duration_s if not stop_on_contact else m * period_us / 1e6,
-        t=t_a[:m],
-        x=x_a[:m],
-        y=y_a[:m],
-        z=z_a[:m],
-        yaw=yaw_a[:m],
-        clearance=clr_a[:m],
-        depth_est=dep_a[:m],
-        task=task_a[:m],
-        nominal=nom_a[:m],
-        escape=esc_a[:m],
+        t=np.array(t_l, dtype=np.float64),
+        x=np.array(x_l, dtype=np.float64),
+        y=np.array(y_l, dtype=np.float64),
+        z=np.array(z_l, dtype=np.float64),
+        yaw=np.array(yaw_l, dtype=np.float64),
+        clearance=np.array(clr_l, dtype=np.float64),
+        depth_est=np.array(dep_l, dtype=np.float64),
+        task=np.array(task_l, dtype=np.int8),
+        nominal=np.array(nom_l, dtype=np.int8),
+        escape=np.array(esc_l, dtype=bool),
         contacts=contacts,
         wall_s=wall,
         pool=(p.length, p.width, p.depth),

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,7 +38,7 @@ from numpy.typing import NDArray
 from services.bridge.protocol import NO_ECHO, Sensors
 from services.sim.config import PlantConfig, SensorConfig
 from services.sim.physics import State, Triple, rotation
-from services.sim.world import World
+from services.sim.world import ConeTarget, World
 
 Rotation = tuple[Triple, Triple, Triple]
 """Body-to-world rotation matrix rows (physics.rotation)."""
@@ -56,6 +57,14 @@ SONAR_AXES: tuple[tuple[float, float, float], ...] = (
     (0.0, 0.0, 1.0),
 )
 """Body-frame unit axes of sonars F, B, L, R, D, U (docs/protocol.md order)."""
+
+
+class Ranges(Protocol):
+    """True sonar ranges F..U by index (m): a tuple, or a lazy sequence that casts a
+    sonar's cone on first use (services/sim/batch.py ``LazyRanges``)."""
+
+    def __getitem__(self, k: int, /) -> float: ...
+
 
 _I16 = 32767
 _NEVER = -math.inf
@@ -124,6 +133,22 @@ class SensorModel:
         self.rays_per_sonar = len(self._cones[0])
         self._listen_max = 2.0 * cfg.sonar_max_range_m / cfg.sound_speed_m_s
         self._mounts = tuple(cfg.sonar_mount_m)
+        self._reach = cfg.sonar_max_range_m + max(self._mounts) + 1e-3
+        self._cone_cos_sin = (math.cos(alpha), math.sin(alpha))
+        # settings read per ping and per frame, as plain tuples (cheaper than the model's)
+        self._ping_constants = (
+            cfg.sonar_lost_echo_prob,
+            cfg.sonar_max_range_m,
+            cfg.sonar_noise_m,
+            cfg.sonar_noise_rel,
+            cfg.sound_speed_m_s,
+        )
+        self._imu_constants = (
+            plant.gravity_m_s2,
+            cfg.accel_noise_m_s2,
+            tuple(cfg.gyro_bias_rad_s),
+            cfg.gyro_noise_rad_s,
+        )
         self._rho_g = self.rho * plant.gravity_m_s2
         self._enc_k = cfg.encoder_ppr / (2.0 * math.pi)
 
@@ -133,11 +158,70 @@ class SensorModel:
         nearest echoing surface in its cone (World.cone_cast); inf when none lies within
         the maximum range or without a world."""
         rot = rotation(s.roll, s.pitch, s.yaw)
-        return tuple(self.true_range(s, k, rot) for k in range(6))
+        beams = self.beam_obstacles(s, rot)
+        return tuple(
+            self.true_range(s, k, rot, beams[k] if beams is not None else None) for k in range(6)
+        )
 
-    def true_range(self, s: State, k: int, rot: Rotation | None = None) -> float:
+    def beam_obstacles(self, s: State, rot: Rotation) -> list[list[ConeTarget]] | None:
+        """For each sonar F..U, the obstacles whose bounding sphere may meet its cone in
+        state ``s`` (``rot`` its body-to-world rotation); None without a world. Computed
+        once per frame, it spares each cone cast the obstacles it cannot see.
+
+        Kept: those within the maximum range + the farthest mount (+ 1 mm) of the hull
+        centre and not outside sonar k's cone by the bound
+        d sin(theta - alpha) = perp cos(alpha) - along sin(alpha) > r + 1e-6 m (the
+        sphere's distance to the cone's surface or apex, with along and perp its centre's
+        coordinates along and off the sonar's axis from the sonar, alpha the half-angle).
+        The margin is far above rounding, so World.cone_cast's own exact test would reject
+        every obstacle left out here: the ranges are the same as without the list."""
+        world = self.world
+        if world is None:
+            return None
+        beams: list[list[ConeTarget]] = [[], [], [], [], [], []]
+        x, y, z = s.x, s.y, s.z
+        r0, r1, r2 = rot
+        ca, sa = self._cone_cos_sin
+        m_f, m_b, m_l, m_r, m_d, m_u = self._mounts
+        reach = self._reach
+        for ob in world.cone_targets:
+            vx, vy, vz = ob[1] - x, ob[2] - y, ob[3] - z
+            # out of every sonar's reach (the 1 mm margin covers comparing squares)
+            far = reach + ob[4]
+            if vx * vx + vy * vy + vz * vz >= far * far:
+                continue
+            # the centre in the body frame: R^T v
+            fx = r0[0] * vx + r1[0] * vy + r2[0] * vz
+            fy = r0[1] * vx + r1[1] * vy + r2[1] * vz
+            fz = r0[2] * vx + r1[2] * vy + r2[2] * vz
+            lim = ob[4] + 1e-6
+            px2, py2, pz2 = fy * fy + fz * fz, fx * fx + fz * fz, fx * fx + fy * fy
+            px, py, pz = math.sqrt(px2), math.sqrt(py2), math.sqrt(pz2)
+            # F, B along +-x; L, R along +-y; D, U along -+z (SONAR_AXES)
+            if px * ca - (fx - m_f) * sa <= lim:
+                beams[0].append(ob)
+            if px * ca - (-fx - m_b) * sa <= lim:
+                beams[1].append(ob)
+            if py * ca - (fy - m_l) * sa <= lim:
+                beams[2].append(ob)
+            if py * ca - (-fy - m_r) * sa <= lim:
+                beams[3].append(ob)
+            if pz * ca - (-fz - m_d) * sa <= lim:
+                beams[4].append(ob)
+            if pz * ca - (fz - m_u) * sa <= lim:
+                beams[5].append(ob)
+        return beams
+
+    def true_range(
+        self,
+        s: State,
+        k: int,
+        rot: Rotation | None = None,
+        near: Sequence[ConeTarget] | None = None,
+    ) -> float:
         """:meth:`true_ranges` for sonar ``k`` alone (``rot``: the body-to-world rotation
-        of ``s`` if the caller has it), so a caller can cast only the sonars that fire."""
+        of ``s`` if the caller has it; ``near``: :meth:`beam_obstacles` of ``s`` for sonar
+        ``k`` if the caller has them), so a caller can cast only the sonars that fire."""
         world = self.world
         if world is None:
             return math.inf
@@ -166,30 +250,30 @@ class SensorModel:
             self._half,
             self.cfg.sonar_max_range_m,
             self._max_inc,
+            near,
         )
         return d
 
     def _ping(self, true_m: float, rng: np.random.Generator) -> tuple[float, int]:
         """Listening time (s) and reading (mm) of one ping with true range ``true_m``."""
-        c = self.cfg
-        lost = rng.random() < c.sonar_lost_echo_prob
+        p_lost, max_m, noise_m, noise_rel, sound = self._ping_constants
+        lost = rng.random() < p_lost
         noise = rng.standard_normal()
-        max_m = c.sonar_max_range_m
         if lost or not true_m < max_m:
             return self._listen_max, NO_ECHO
-        meas = true_m + noise * (c.sonar_noise_m + c.sonar_noise_rel * true_m)
+        meas = true_m + noise * (noise_m + noise_rel * true_m)
         if meas >= max_m:
             return self._listen_max, NO_ECHO
-        listen = 2.0 * (0.0 if true_m < 0.0 else true_m) / c.sound_speed_m_s
+        listen = 2.0 * (0.0 if true_m < 0.0 else true_m) / sound
         mm = round(meas * 1000.0)
         return listen, NO_ECHO - 1 if mm > NO_ECHO - 1 else (0 if mm < 0 else mm)
 
     def advance_sonars(
-        self, st: SonarState, t: float, true_m: Sequence[float], rng: np.random.Generator
+        self, st: SonarState, t: float, true_m: Ranges, rng: np.random.Generator
     ) -> SonarState:
         """Complete every ping whose echo is due at or before ``t`` (s) and fire the next
-        ones, in turn F, B, L, R, D, U; ``true_m`` are :meth:`true_ranges` at ``t`` (any
-        sequence: the batch runner passes one that casts a sonar's cone on first use)."""
+        ones, in turn F, B, L, R, D, U; ``true_m`` are :meth:`true_ranges` at ``t`` (or a lazy
+        :class:`Ranges`: only the sonars that fire are read)."""
         index, fire_t, due_t, due_mm = st.index, st.fire_t, st.due_t, st.due_mm
         if due_t == _NEVER:  # nothing in flight yet: fire the first ping
             listen, due_mm = self._ping(true_m[index], rng)
@@ -209,22 +293,18 @@ class SensorModel:
     # -------------------------------------------------------------- IMU and rest
     def imu(self, s: State, rng: np.random.Generator) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Raw accelerometer and gyroscope x, y, z (LSB, body frame FLU)."""
-        c = self.cfg
-        g = self.plant.gravity_m_s2
+        g, na, (b0, b1, b2), ng = self._imu_constants
         cf, sf = math.cos(s.roll), math.sin(s.roll)
         ct, st = math.cos(s.pitch), math.sin(s.pitch)
         # plain floats (the same values) make the arithmetic below cheaper than numpy scalars
         n0, n1, n2, n3, n4, n5 = rng.standard_normal(6).tolist()
         ac0, ac1, ac2 = s.accel
         k_a = ACCEL_LSB_PER_G / G0
-        na = c.accel_noise_m_s2
         lo, hi = -_I16 - 1, _I16
         a0 = round((ac0 - g * st + na * n0) * k_a)
         a1 = round((ac1 + g * ct * sf + na * n1) * k_a)
         a2 = round((ac2 + g * ct * cf + na * n2) * k_a)
         k_g = GYRO_LSB_PER_DEG_S * 180.0 / math.pi
-        b0, b1, b2 = c.gyro_bias_rad_s
-        ng = c.gyro_noise_rad_s
         g0 = round((s.p + b0 + ng * n3) * k_g)
         g1 = round((s.q + b1 + ng * n4) * k_g)
         g2 = round((s.r + b2 + ng * n5) * k_g)
@@ -266,21 +346,26 @@ class SensorModel:
     ) -> Sensors:
         """One SENSORS frame at device time ``t`` (s) from the plant state and the sonars'
         latest readings (advance them to ``t`` first with :meth:`advance_sonars`)."""
-        t_ms = math.floor(t * 1000.0 + 1e-6)
         floor = math.floor
-        ages = tuple(
-            NO_ECHO if d == _NEVER else _clamp(floor((t - d) * 1000.0 + 1e-6), 0, NO_ECHO)
-            for d in sonar.done_t
-        )
+        t_ms = floor(t * 1000.0 + 1e-6)
+        ages = []
+        for d in sonar.done_t:
+            if d == _NEVER:
+                ages.append(NO_ECHO)
+            else:
+                age = floor((t - d) * 1000.0 + 1e-6)
+                ages.append(0 if age < 0 else (NO_ECHO if age > NO_ECHO else age))
         accel, gyro = self.imu(s, rng)
+        # positional, in the field order: seq, t_ms, sonar_mm, sonar_age_ms, accel, gyro,
+        # pressure, encoders, flags
         return Sensors(
-            seq=seq & 0xFFFF,
-            t_ms=t_ms & 0xFFFF_FFFF,
-            sonar_mm=sonar.range_mm,  # type: ignore[arg-type]
-            sonar_age_ms=ages,  # type: ignore[arg-type]
-            accel=accel,  # type: ignore[arg-type]
-            gyro=gyro,  # type: ignore[arg-type]
-            pressure=self.pressure(s, rng),
-            encoders=self.encoders(s),
-            flags=flags & 0xFFFF,
+            seq & 0xFFFF,
+            t_ms & 0xFFFF_FFFF,
+            sonar.range_mm,  # type: ignore[arg-type]
+            tuple(ages),  # type: ignore[arg-type]
+            accel,  # type: ignore[arg-type]
+            gyro,  # type: ignore[arg-type]
+            self.pressure(s, rng),
+            self.encoders(s),
+            flags & 0xFFFF,
         )
