@@ -14,16 +14,16 @@ from __future__ import annotations
 
 import math
 
-from services.common.messages import EstimatedState, SensorFrame
+from services.common.messages import SONARS, EstimatedState, SensorFrame
 from services.sensing.config import MOTORS, SensingConfig
 from services.sensing.observers import (
+    NO_ECHO_MM,
+    SONAR_AXES,
     AttitudeIntegrator,
     SurfaceCalibrator,
     SurgeObserver,
     ThreePointDifferentiator,
     depth_from_reading,
-    obstacle_points,
-    sonar_range_m,
     surge_accel,
     wrap_angle,
 )
@@ -64,6 +64,11 @@ class StateEstimator:
             cfg.encoder_signs[m] * 2.0 * math.pi / cfg.encoder_ppr[m] for m in MOTORS
         ]
         self._mounts = dict(cfg.sonar_mount_m)
+        # per sonar F..U: its body axis u_k and mount l_k, for the points (l_k + s_k) u_k
+        self._sonar_geometry = tuple((*SONAR_AXES[k], self._mounts[k]) for k in SONARS)
+        # settings read every frame, as plain attributes (cheaper than the model's)
+        self._range_window = (cfg.min_range_m, cfg.max_range_m)
+        self._p_atm, self._rho, self._g = cfg.p_atm_pa, cfg.rho_kg_m3, cfg.g_m_s2
         self._surface = SurfaceCalibrator(cfg.surface_calibration_samples)
         if cfg.surface_reading is not None:
             self._surface.set(cfg.surface_reading)
@@ -121,7 +126,6 @@ class StateEstimator:
 
     def update(self, frame: SensorFrame) -> EstimatedState:
         """Estimate the state at ``frame``'s time; copies seq, t_ms and rx_ns through."""
-        cfg = self.config
         prev_t_ms = self._last_t_ms
         first = not self._started
         t_ms, broken = self._unwrap_time(frame.t_ms)
@@ -130,15 +134,24 @@ class StateEstimator:
         advance = first or broken or t_ms > prev_t_ms
         t = t_ms * 0.001
 
-        # sonar
-        lo, hi = cfg.min_range_m, cfg.max_range_m
-        ranges = [sonar_range_m(mm, lo, hi) for mm in frame.sonar_mm]
+        # sonar: sonar_range_m and obstacle_points (SPEC 2), inlined (same arithmetic)
+        lo, hi = self._range_window
+        ranges: list[float | None] = []
+        points: list[list[float]] = []
+        for mm, (ux, uy, uz, mount) in zip(frame.sonar_mm, self._sonar_geometry, strict=True):
+            r = mm * 0.001
+            if mm == NO_ECHO_MM or r < lo or r >= hi:
+                ranges.append(None)
+            else:
+                ranges.append(r)
+                d = mount + r
+                points.append([d * ux, d * uy, d * uz])
 
         # pressure
         d = float(frame.pressure_raw)
         d_atm = self._surface.feed(d)
         if d_atm is not None and d > 0.0:
-            self._depth = depth_from_reading(d, d_atm, cfg.p_atm_pa, cfg.rho_kg_m3, cfg.g_m_s2)
+            self._depth = depth_from_reading(d, d_atm, self._p_atm, self._rho, self._g)
 
         # IMU
         sa, sg = self._accel_scale, self._gyro_scale
@@ -169,7 +182,7 @@ class StateEstimator:
                 phi = (counts[i] + self._count_offset[i]) * self._enc_scale[i]
                 self._motor_speed[i] = self._enc_diff[i].update(t, phi)
                 self._ang_accel[i] = self._rate_diff[i].update(t, rates[i])
-            a_x = surge_accel(fx, att[1], cfg.g_m_s2)
+            a_x = surge_accel(fx, att[1], self._g)
             surge = self._surge.update(t, a_x, self._motor_speed[0])
         else:
             att = self._attitude.angles
@@ -187,5 +200,5 @@ class StateEstimator:
             ang_accel_rad_s2=list(self._ang_accel),
             surge_m_s=surge,
             motor_speed_rad_s=list(self._motor_speed),
-            obstacles_body_m=obstacle_points(ranges, self._mounts),
+            obstacles_body_m=points,
         )
