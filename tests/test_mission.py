@@ -123,6 +123,28 @@ def test_without_escape_the_source_chain_backs_off_and_returns_forever() -> None
     assert switches >= 4  # back and forth
 
 
+@pytest.mark.parametrize(("side_blocked_m", "side"), [(None, "L"), (1.0, "R")])
+def test_mid_escape_side_change_threshold(side_blocked_m: float | None, side: str) -> None:
+    """The chosen side closing in to 1.5 m re-picks the side under the default threshold
+    (escape_front_m, 2 m), and keeps it with escape_side_blocked_m = 1.0 (narrow pools:
+    sides under 2 m made the escape flip back and forth)."""
+    cfg = PlannerConfig(
+        mission=MissionSection(
+            escape_hold_s=0.0, escape_release_s=0.0, escape_side_blocked_m=side_blocked_m
+        )
+    )
+    m = Mission(cfg)
+    assert m.update({"F": 1.0, "L": 2.5, "R": 3.0}, 0.0).nominal == "R"
+    assert m.update({"F": 1.0, "L": 2.5, "R": 1.5}, 0.02).nominal == side
+    # under 1.0 m even the stricter threshold re-picks
+    assert m.update({"F": 1.0, "L": 2.5, "R": 0.8}, 0.04).nominal == "L"
+
+
+def test_side_blocked_must_be_positive() -> None:
+    with pytest.raises(ValidationError, match="escape_side_blocked_m"):
+        MissionSection(escape_side_blocked_m=0.0)
+
+
 def test_escape_side_hysteresis_keeps_the_last_side_when_sides_are_equal() -> None:
     cfg = PlannerConfig(mission=MissionSection(escape_hold_s=0.0, escape_release_s=0.0))
     m = Mission(cfg)

@@ -106,6 +106,9 @@ class MissionSection(Section):
     escape_side_margin_m: float = Field(default=0.3, ge=0.0, allow_inf_nan=False)
     """Side hysteresis (m): the escape side changes only when the other side is freer by
     more than this; within it the side of the previous escape is kept."""
+    escape_side_blocked_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
+    """Mid-escape side change (m): the chosen side is re-picked when its range falls under
+    this; None = ``escape_front_m`` (a side as close as a blocked front)."""
     escape_beta: float = Field(default=0.5, ge=0.0, le=1.0)
     """Blend weight per time constant T used while escaping (instead of the chain's beta),
     so the turn wins over the chain's absorbing "backward" state in about a second."""

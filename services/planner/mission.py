@@ -154,6 +154,9 @@ class Mission:
         self._vertical_m = m.escape_vertical_m
         self._clear_m = m.escape_clear_m
         self._margin_m = m.escape_side_margin_m
+        self._side_blocked_m = (
+            m.escape_front_m if m.escape_side_blocked_m is None else m.escape_side_blocked_m
+        )
         self._vertical_on = m.escape_vertical
         self._back_m = m.escape_back_m
         self._backing = False
@@ -241,7 +244,7 @@ class Mission:
             was = self._way.active
             s = self._range(ranges, sonar)
             if self._way.update(s < thr, s >= thr + self._clear_m, t):
-                if not was or self._range(ranges, self._side) < self._front_m:
+                if not was or self._range(ranges, self._side) < self._side_blocked_m:
                     # a new escape, or the chosen side closed in too: (re)pick with the
                     # side hysteresis, which keeps the side unless the other is freer
                     self._side = self._pick_side(ranges, self._side)
