@@ -195,3 +195,22 @@ def test_tuned_controller_reads_the_robot_configuration() -> None:
     assert isinstance(tuned, PlannerController) and isinstance(plain, PlannerController)
     assert tuned.mission.config == cfg.planner != PlannerConfig()
     assert plain.mission.config == PlannerConfig()
+
+
+def test_tune_prints_valid_best_settings(capsys: pytest.CaptureFixture[str]) -> None:
+    """`auv eval --tune` end to end on one short course: every TUNE_GRID candidate runs, and
+    the best settings it prints load as a [planner] section (a grid value of None, the
+    default rule base, is left out: TOML has no null)."""
+    import tomllib
+
+    from services.sim.evaluate import main, tune_candidates
+
+    assert main(["--tune", "--courses", "1", "--seed", "0", "--duration", "4", "--jobs", "1"]) == 0
+    out = capsys.readouterr().out
+    head = "best settings (the [planner] of config/auv0.toml):"
+    assert head in out
+    text = out.split(head, 1)[1].split("\n\n", 1)[0]
+    best = tomllib.loads(text)["planner"]
+    PlannerConfig.model_validate(best)
+    assert len(tune_candidates()) == 8
+    assert f"{len(tune_candidates())} runs" in out

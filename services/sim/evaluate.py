@@ -535,6 +535,11 @@ def _label(v: Any) -> str:
     return f"{v:g}"
 
 
+def _toml_ready(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` without its None values (TOML has no null; a key left out is its default)."""
+    return {k: _toml_ready(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
+
+
 def tune_candidates() -> list[tuple[str, dict[str, Any]]]:
     """Every combination of :data:`TUNE_GRID` on top of :data:`TUNE_BASE`, as (label,
     planner-section dict)."""
@@ -647,7 +652,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         import tomli_w
 
         console.print("best settings (the [planner] of config/auv0.toml):", markup=False)
-        console.print(tomli_w.dumps({"planner": best}), markup=False)
+        console.print(tomli_w.dumps({"planner": _toml_ready(best)}), markup=False)
     else:
         console.print(table(sums))
     sim_s = sum(m.duration_s for m in metrics)
