@@ -197,6 +197,12 @@ def test_tuned_controller_reads_the_robot_configuration() -> None:
     assert plain.mission.config == PlannerConfig()
 
 
+def _printed_toml(out: str, head: str) -> str:
+    """The TOML printed after ``head``, up to the line with the run count."""
+    body = out.split(head, 1)[1]
+    return body[: body.index(" runs, ")].rsplit("\n", 1)[0]
+
+
 def test_tune_prints_valid_best_settings(capsys: pytest.CaptureFixture[str]) -> None:
     """`auv eval --tune` end to end on one short course: every TUNE_GRID candidate runs, and
     the best settings it prints load as a [planner] section (a grid value of None, the
@@ -209,8 +215,31 @@ def test_tune_prints_valid_best_settings(capsys: pytest.CaptureFixture[str]) -> 
     out = capsys.readouterr().out
     head = "best settings (the [planner] of config/auv0.toml):"
     assert head in out
-    text = out.split(head, 1)[1].split("\n\n", 1)[0]
-    best = tomllib.loads(text)["planner"]
+    best = tomllib.loads(_printed_toml(out, head))["planner"]
     PlannerConfig.model_validate(best)
+    assert best["chain"]["lam"] == {"D": 0.01, "U": 0.01}  # TUNE_BASE is in every candidate
+    assert best["mission"]["escape_side_blocked_m"] == 1.0
     assert len(tune_candidates()) == 8
     assert f"{len(tune_candidates())} runs" in out
+
+
+def test_tune_with_selection_ranks_the_top_candidates_on_other_seeds(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """`--select` runs the candidates within --select-within of the best on the selection
+    seeds and ranks them again; the printed best is one of them."""
+    import tomllib
+
+    from services.sim.evaluate import main
+
+    argv = ["--tune", "--courses", "1", "--seed", "0", "--duration", "4", "--jobs", "1"]
+    argv += ["--select", "10,20", "--select-courses", "1", "--select-within", "0"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "selection: " in out and "on 2 courses (seeds 10, 20.., 1 each)" in out
+    n = int(out.split("selection: ", 1)[1].split(" candidate", 1)[0])
+    assert 1 <= n <= 8
+    assert f"{8 + 2 * n} runs" in out
+    head = "best settings (the [planner] of config/auv0.toml):"
+    best = tomllib.loads(_printed_toml(out, head))["planner"]
+    PlannerConfig.model_validate(best)

@@ -598,7 +598,21 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     ev.add_argument(
         "--tune",
         action="store_true",
-        help="search TUNE_GRID for the planner on these courses and print the best settings",
+        help="search TUNE_GRID for the planner on these courses and print the best settings "
+        "(with --select, the best on the selection sets among the top candidates)",
+    )
+    ev.add_argument(
+        "--select",
+        default="",
+        help="with --tune: comma-separated first seeds of selection sets; the candidates "
+        "within --select-within successes of the best are run on them and ranked again",
+    )
+    ev.add_argument("--select-courses", type=int, default=100, help="courses per selection set")
+    ev.add_argument(
+        "--select-within",
+        type=int,
+        default=1,
+        help="tuning successes below the best that still go to the selection",
     )
     ev.set_defaults(func=cmd_eval)
     return ev
@@ -645,19 +659,49 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     wall = time.perf_counter() - t0
     sums = summarize(metrics)
+    n_runs, sim_s = len(metrics), sum(m.duration_s for m in metrics)
     if args.tune:
         sums = rank(sums)
-        best = dict(cands)[sums[0].controller]
         console.print(table(sums))
+        sel = [int(x) for x in args.select.split(",") if x.strip()]
+        if sel:
+            floor = sums[0].successes - args.select_within
+            keep = [x.controller for x in sums if x.successes >= floor]
+            picked = [(lab, PlannerConfig.model_validate(d)) for lab, d in cands if lab in keep]
+            sel_courses = [
+                CourseSpec(seed=s0 + i) for s0 in sel for i in range(args.select_courses)
+            ]
+            console.print(
+                f"selection: {len(picked)} candidate(s) within {args.select_within} of the "
+                f"best, on {len(sel_courses)} courses (seeds {', '.join(map(str, sel))}.., "
+                f"{args.select_courses} each)",
+                markup=False,
+            )
+            with Progress(console=console, transient=False) as bar:
+                task = bar.add_task("selection", total=len(sel_courses) * len(picked))
+                sel_metrics = evaluate(
+                    sel_courses,
+                    picked,
+                    cfg,
+                    duration_s=args.duration,
+                    jobs=args.jobs,
+                    progress=lambda m: bar.advance(task),
+                )
+            n_runs += len(sel_metrics)
+            sim_s += sum(m.duration_s for m in sel_metrics)
+            wall = time.perf_counter() - t0
+            metrics = sel_metrics  # the report shows the selection
+            sums = rank(summarize(sel_metrics))
+            console.print(table(sums))
+        best = dict(cands)[sums[0].controller]
         import tomli_w
 
         console.print("best settings (the [planner] of config/auv0.toml):", markup=False)
         console.print(tomli_w.dumps({"planner": _toml_ready(best)}), markup=False)
     else:
         console.print(table(sums))
-    sim_s = sum(m.duration_s for m in metrics)
     console.print(
-        f"{len(metrics)} runs, {sim_s:.0f} s simulated in {wall:.1f} s wall "
+        f"{n_runs} runs, {sim_s:.0f} s simulated in {wall:.1f} s wall "
         f"({sim_s / wall:.0f}x real time over {max(1, min(args.jobs, 2))} worker(s))"
     )
     if args.out is not None:
