@@ -697,7 +697,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         import tomli_w
 
         console.print("best settings (the [planner] of config/auv0.toml):", markup=False)
-        console.print(tomli_w.dumps({"planner": _toml_ready(best)}), markup=False)
+        shown = _toml_ready(best)
+        rules = shown.get("fuzzy", {}).get("rules")
+        if rules is not None and Path(rules).parent == ROBOT_CONFIG.parent:
+            shown["fuzzy"]["rules"] = Path(rules).name  # relative to the robot file
+        console.print(tomli_w.dumps({"planner": shown}), markup=False)
     else:
         console.print(table(sums))
     console.print(
