@@ -140,6 +140,34 @@ def test_mid_escape_side_change_threshold(side_blocked_m: float | None, side: st
     assert m.update({"F": 1.0, "L": 2.5, "R": 0.8}, 0.04).nominal == "L"
 
 
+def test_a_boxed_in_escape_lets_the_robot_approach() -> None:
+    """Front at 1.5 m for ever (a row of pillars 1.5 m ahead, sides free): with
+    escape_front_stuck_m = 1.0 the escape, latched for escape_stuck_s, gives way to the
+    mission's task (the front is blocked only under 1 m now); it comes back under 1 m, and
+    without the setting the escape never ends."""
+
+    def run(stuck_m: float | None) -> list[MissionOutput]:
+        cfg = PlannerConfig(
+            mission=MissionSection(escape_front_stuck_m=stuck_m, escape_stuck_s=5.0)
+        )
+        m = Mission(cfg)
+        return [m.update({"F": 1.5, "L": 4.0, "R": 3.0}, k * 0.02) for k in range(600)]
+
+    plain = run(None)
+    assert all(o.escape == "front_blocked" for o in plain[50:])
+    boxed = run(1.0)
+    t_free = next(k * 0.02 for k, o in enumerate(boxed) if k > 50 and o.escape == "")
+    # latched at 0.3 s, boxed in 5 s later, released after escape_release_s (1 s) clear
+    assert 5.3 <= t_free <= 6.5
+    m = Mission(PlannerConfig(mission=MissionSection(escape_front_stuck_m=1.0, escape_stuck_s=5.0)))
+    for k in range(400):
+        m.update({"F": 1.5, "L": 4.0, "R": 3.0}, k * 0.02)
+    assert m.update({"F": 1.5, "L": 4.0, "R": 3.0}, 8.0).escape == ""
+    # closer than the boxed-in distance: blocked again (after escape_hold_s)
+    outs = [m.update({"F": 0.8, "L": 4.0, "R": 3.0}, 8.0 + k * 0.02) for k in range(1, 30)]
+    assert outs[-1].escape == "front_blocked"
+
+
 def test_side_blocked_must_be_positive() -> None:
     with pytest.raises(ValidationError, match="escape_side_blocked_m"):
         MissionSection(escape_side_blocked_m=0.0)

@@ -109,6 +109,13 @@ class MissionSection(Section):
     escape_side_blocked_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
     """Mid-escape side change (m): the chosen side is re-picked when its range falls under
     this; None = ``escape_front_m`` (a side as close as a blocked front)."""
+    escape_stuck_s: float = Field(default=20.0, gt=0.0, allow_inf_nan=False)
+    """An escape latched this long (s) counts as boxed in: for this long again after
+    that (extended while it lasts), the front is blocked only under
+    ``escape_front_stuck_m``, so the robot may approach a gap the normal distance keeps it
+    from."""
+    escape_front_stuck_m: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
+    """The blocked distance (m) while boxed in; None = off (always ``escape_front_m``)."""
     escape_beta: float = Field(default=0.5, ge=0.0, le=1.0)
     """Blend weight per time constant T used while escaping (instead of the chain's beta),
     so the turn wins over the chain's absorbing "backward" state in about a second."""

@@ -159,6 +159,10 @@ class Mission:
         )
         self._vertical_on = m.escape_vertical
         self._back_m = m.escape_back_m
+        self._stuck_s = m.escape_stuck_s
+        self._stuck_m = m.escape_front_stuck_m
+        self._latched_since: float | None = None
+        self._stuck_until = -math.inf
         self._backing = False
         self._hold_s = m.echo_hold_s
         # last echo of each sonar: (range m, time s); used only with echo_hold_s > 0
@@ -236,6 +240,12 @@ class Mission:
         nominal = self._nominal
         way = _WAY.get(nominal)
         thr = self._front_m
+        if self._stuck_m is not None and way is not None:
+            since = self._latched_since
+            if since is not None and t - since >= self._stuck_s:
+                self._stuck_until = t + self._stuck_s
+            if t < self._stuck_until:
+                thr = self._stuck_m  # boxed in: let the robot approach a gap
         if way is None and self._vertical_on:
             way = _WAY_VERTICAL.get(nominal)
             thr = self._vertical_m
@@ -243,7 +253,12 @@ class Mission:
             sonar, reason = way
             was = self._way.active
             s = self._range(ranges, sonar)
-            if self._way.update(s < thr, s >= thr + self._clear_m, t):
+            active = self._way.update(s < thr, s >= thr + self._clear_m, t)
+            if not active:
+                self._latched_since = None
+            elif self._latched_since is None:
+                self._latched_since = t
+            if active:
                 if not was or self._range(ranges, self._side) < self._side_blocked_m:
                     # a new escape, or the chosen side closed in too: (re)pick with the
                     # side hysteresis, which keeps the side unless the other is freer

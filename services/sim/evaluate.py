@@ -506,13 +506,15 @@ TUNE_BASE: dict[str, Any] = {
         "escape_back_m": 0.6,
         "escape_vertical_m": 0.3,
         "escape_side_blocked_m": 1.0,
+        "escape_front_stuck_m": 1.0,
     },
 }
 """Settings every tuning candidate shares: the bottom and surface must not drive the chain
 (lambda_D = lambda_U = 0.01/m), lost echoes are held for 0.3 s, a front under 0.6 m backs
 off first, the bottom/surface push starts at 0.3 m (the earlier rounds' choices) and a
-side is re-picked mid-escape only under 1 m (chosen on held-out seeds after the tuning
-seeds tied, docs/evaluation.md "Fourth round")."""
+side is re-picked mid-escape only under 1 m and a boxed-in escape (latched 20 s) blocks
+only under 1 m (both chosen on the selection seeds after the tuning seeds tied,
+docs/evaluation.md "Fourth round")."""
 
 TUNED_RULES = ROBOT_CONFIG.parent / "rules-auv0.toml"
 """The tuned rule base (yaw sets scaled, counter-steer rules) that config/auv0.toml names."""
