@@ -116,10 +116,6 @@ class DepthHold:
         self._rate += (1.0 - theta) * (1.0 - theta) * e / dt
         return self._d
 
-    def release(self) -> None:
-        """Let go of the held depth (a vertical task runs); the next hold captures anew."""
-        self.target_m = None
-
     def ballast(self, depth_m: float, ballast_speed_rad_s: float, t_s: float, hold: bool) -> float:
         """One cycle: observe the sample, then the ballast speed (rad/s) of the law above
         while ``hold`` (capturing the depth and the screw angle when the hold engages),

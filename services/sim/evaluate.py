@@ -647,18 +647,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return 2
     courses = [CourseSpec(path=str(p)) for p in args.world]
     courses += [CourseSpec(seed=args.seed + i) for i in range(args.courses)]
-    total = len(courses) * len(names)
     t0 = time.perf_counter()
-    with Progress(console=console, transient=False) as bar:
-        task = bar.add_task(f"{len(courses)} courses x {len(names)} controllers", total=total)
-        metrics = evaluate(
-            courses,
-            names,
-            cfg,
-            duration_s=args.duration,
-            jobs=args.jobs,
-            progress=lambda m: bar.advance(task),
-        )
+
+    def run(
+        label: str, cs: list[CourseSpec], ns: Sequence[str | tuple[str, PlannerConfig]]
+    ) -> list[CourseMetrics]:
+        with Progress(console=console, transient=False) as bar:
+            task = bar.add_task(label, total=len(cs) * len(ns))
+            return evaluate(
+                cs,
+                ns,
+                cfg,
+                duration_s=args.duration,
+                jobs=args.jobs,
+                progress=lambda m: bar.advance(task),
+            )
+
+    metrics = run(f"{len(courses)} courses x {len(names)} controllers", courses, names)
     wall = time.perf_counter() - t0
     sums = summarize(metrics)
     n_runs, sim_s = len(metrics), sum(m.duration_s for m in metrics)
@@ -669,7 +674,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if sel:
             floor = sums[0].successes - args.select_within
             keep = [x.controller for x in sums if x.successes >= floor]
-            picked = [(lab, PlannerConfig.model_validate(d)) for lab, d in cands if lab in keep]
+            picked = [n for n in names if isinstance(n, tuple) and n[0] in keep]
             sel_courses = [
                 CourseSpec(seed=s0 + i) for s0 in sel for i in range(args.select_courses)
             ]
@@ -679,16 +684,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 f"{args.select_courses} each)",
                 markup=False,
             )
-            with Progress(console=console, transient=False) as bar:
-                task = bar.add_task("selection", total=len(sel_courses) * len(picked))
-                sel_metrics = evaluate(
-                    sel_courses,
-                    picked,
-                    cfg,
-                    duration_s=args.duration,
-                    jobs=args.jobs,
-                    progress=lambda m: bar.advance(task),
-                )
+            sel_metrics = run("selection", sel_courses, picked)
             n_runs += len(sel_metrics)
             sim_s += sum(m.duration_s for m in sel_metrics)
             wall = time.perf_counter() - t0
