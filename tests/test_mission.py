@@ -471,6 +471,26 @@ def test_back_off_when_the_way_is_too_close_to_turn() -> None:
         PlannerConfig(mission=MissionSection(escape_back_m=4.8))
 
 
+def test_back_off_stops_when_the_way_behind_closes() -> None:
+    """The back-off runs only while the sonar behind reads at least escape_back_m: with an
+    obstacle behind, the escape turns in place instead of reversing into it."""
+    cfg = PlannerConfig(
+        mission=MissionSection(escape_back_m=0.6, escape_hold_s=0.0, escape_release_s=0.0)
+    )
+    m = Mission(cfg)
+    seq = [(2.0, "B"), (1.0, "B"), (0.65, "B"), (0.55, "R"), (0.8, "B"), (None, "B")]
+    got = [
+        m.update({"F": 0.5, "B": b, "L": 1.0, "R": 3.0}, 0.02 * i).nominal
+        for i, (b, _) in enumerate(seq)
+    ]
+    assert got == [n for _, n in seq]
+    # nominal B backs off forward: the front sonar is the way behind
+    m = Mission(cfg)
+    m.set_nominal("B")
+    assert m.update({"B": 0.4, "F": 0.3, "L": 3.0, "R": 1.0}, 0.0).nominal == "L"
+    assert m.update({"B": 0.4, "F": 2.0, "L": 3.0, "R": 1.0}, 0.02).nominal == "F"
+
+
 def test_return_phase_lasts_until_return_until_q() -> None:
     """After an escape the return phase (return_beta) holds until the mission's task has
     probability return_until_q; then the chain's beta takes over. A higher threshold drains

@@ -138,8 +138,10 @@ class MissionSection(Section):
     escape_back_m: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
     """While a front (back) escape runs and the way is closer than this (m), the escape's
     task is to back off (B; F for nominal B) instead of turning, until the way is at
-    escape_back_m + escape_clear_m; then the turn resumes. 0 = never back off (a turn with
-    the nose that close can sweep the hull into what the sonar sees)."""
+    escape_back_m + escape_clear_m; then the turn resumes. It backs off only while the
+    sonar behind (B; F for nominal B) reads at least this too: with something that close
+    behind, it turns in place instead. 0 = never back off (a turn with the nose that close
+    can sweep the hull into what the sonar sees)."""
     echo_hold_s: float = Field(default=0.0, ge=0.0, allow_inf_nan=False)
     """Lost-echo hold (s): a sonar reporting no echo within this time of its last echo
     reports that echo instead (to the chain and the escape rules). The sonars lose ~2 % of

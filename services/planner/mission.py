@@ -264,9 +264,11 @@ class Mission:
                     # side hysteresis, which keeps the side unless the other is freer
                     self._side = self._pick_side(ranges, self._side)
                 if nominal in _WAY and self._back_m > 0.0:
-                    # too close to turn: back off first (hysteresis escape_clear_m)
+                    # too close to turn: back off first (hysteresis escape_clear_m), but
+                    # only while the way behind reads at least escape_back_m
                     lim = self._back_m + (self._clear_m if self._backing else 0.0)
-                    self._backing = s < lim
+                    behind = self._range(ranges, "B" if nominal == "F" else "F")
+                    self._backing = s < lim and behind >= self._back_m
                     if self._backing:
                         return ("B" if nominal == "F" else "F"), reason
                 return self._side, reason
