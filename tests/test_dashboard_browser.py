@@ -189,8 +189,10 @@ def browser_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[st
     if not Path(CHROMIUM).exists():
         if os.geteuid() == 0:  # scripts/setup.sh installs it as root: its absence is a bug
             pytest.fail("Debian's chromium is not installed: run scripts/setup.sh")
-        pytest.skip("!!! SKIPPED, NOT ROOT: Debian's chromium is not installed and "
-                    "scripts/setup.sh cannot install it without root")
+        pytest.skip(
+            "!!! SKIPPED, NOT ROOT: Debian's chromium is not installed and "
+            "scripts/setup.sh cannot install it without root"
+        )
     procs = Procs(tmp_path_factory.mktemp("dashboard-browser"))
     feeder: Feeder | None = None
     try:
@@ -311,6 +313,52 @@ def test_page_renders_teleop_and_estop_reach_the_bus(
             time.sleep(0.6)
             assert [m for m in feeder.teleop[n1:] if not m.release] == []
             page.evaluate("delete document.hasFocus")
+
+            # Gamepad: headless chromium has none, so one is plugged in the way the page
+            # reads it (the gamepadconnected event and navigator.getGamepads): the left
+            # stick forward drives thrust, a stick inside the dead zone (0.12) sends
+            # nothing, and unplugging the pad releases the lease.
+            page.locator("header .title").click()
+            n2 = len(feeder.teleop)
+            page.evaluate(
+                """() => {
+                  window.__pad = { index: 0, id: 'test pad', connected: true,
+                                   axes: [0.05, -0.8, 0.0, 0.0], buttons: [] };
+                  navigator.getGamepads = () => [window.__pad];
+                  const ev = new Event('gamepadconnected');
+                  Object.defineProperty(ev, 'gamepad', { value: window.__pad });
+                  window.dispatchEvent(ev);
+                }"""
+            )
+            page.wait_for_function(
+                "document.getElementById('pad').textContent === 'gamepad: test pad'",
+                timeout=10000,
+            )
+            got = wait_for(
+                lambda: [m for m in feeder.teleop[n2:] if m.thrust > 0 and not m.release],
+                10,
+                "a TeleopCommand with thrust > 0 from the gamepad",
+            )
+            # stick at 0.8 of full: 0.8 x 50 % of 30 rad/s; the steer axis sits in the dead zone
+            assert got[0].thrust == pytest.approx(12.0) and got[0].steer == 0.0
+            page.evaluate(
+                """() => {
+                  const ev = new Event('gamepaddisconnected');
+                  Object.defineProperty(ev, 'gamepad', { value: window.__pad });
+                  window.dispatchEvent(ev);
+                }"""
+            )
+            wait_for(
+                lambda: [m for m in feeder.teleop[n2:] if m.release],
+                10,
+                "the release after the gamepad was unplugged",
+            )
+            page.wait_for_function(
+                "document.getElementById('pad').textContent === 'no gamepad'", timeout=10000
+            )
+            n3 = len(feeder.teleop)
+            time.sleep(0.6)
+            assert [m for m in feeder.teleop[n3:] if not m.release] == []
 
             # E-stop button.
             page.locator("#estop").click()
