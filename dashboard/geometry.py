@@ -63,18 +63,18 @@ def wxyz_to_matrix(q: Wxyz) -> npt.NDArray[np.float64]:
 def x_to_axis(u: tuple[float, float, float]) -> Wxyz:
     """Quaternion (w, x, y, z) that turns the +x axis onto the unit vector ``u``.
 
-    Shortest arc: q = normalise(1 + x.u, x cross u); for u = -x (antiparallel) a half
-    turn about +z.
+    Shortest arc: a turn by theta = atan2(|x cross u|, x.u) about x cross u, written with
+    the half angle (q = (cos theta/2, sin theta/2 * axis)), which stays exact next to
+    u = -x, where the textbook normalise(1 + x.u, x cross u) cancels to nothing; for u = -x
+    itself a half turn about +z.
     """
     ux, uy, uz = u
-    n = math.sqrt(ux * ux + uy * uy + uz * uz)
-    ux, uy, uz = ux / n, uy / n, uz / n
-    w = 1.0 + ux
-    if w < 1e-9:
-        return (0.0, 0.0, 0.0, 1.0)
-    qx, qy, qz = 0.0, -uz, uy  # (1,0,0) x u
-    norm = math.sqrt(w * w + qx * qx + qy * qy + qz * qz)
-    return (w / norm, qx / norm, qy / norm, qz / norm)
+    s = math.hypot(uy, uz)  # |(1,0,0) x u| = |(0, -uz, uy)|
+    if s == 0.0:
+        return (1.0, 0.0, 0.0, 0.0) if ux > 0.0 else (0.0, 0.0, 0.0, 1.0)
+    half = 0.5 * math.atan2(s, ux)
+    k = math.sin(half) / s
+    return (math.cos(half), 0.0, -uz * k, uy * k)
 
 
 def cone_mesh(

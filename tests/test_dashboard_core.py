@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
@@ -177,6 +177,8 @@ def test_pitch_up_tilts_the_nose_up() -> None:
         lambda u: math.sqrt(sum(c * c for c in u)) > 1e-3
     )
 )
+@example((-0.25, 0.0, 4.2046667113148015e-10))  # next to -x: the textbook formula cancels
+@example((-1.0, 1e-5, 0.0))
 def test_x_to_axis_turns_x_onto_u(u: tuple[float, float, float]) -> None:
     n = math.sqrt(sum(c * c for c in u))
     got = wxyz_to_matrix(x_to_axis(u)) @ np.array([1.0, 0.0, 0.0])
