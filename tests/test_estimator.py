@@ -61,6 +61,24 @@ def test_passthrough_and_sonar() -> None:
     assert s.obstacles_body_m[2] == pytest.approx([0.0, 0.0, 4.999 + mounts["U"]])
 
 
+def test_inlined_sonar_conversion_equals_the_reference_functions() -> None:
+    """The estimator inlines sonar_range_m and obstacle_points (a per-frame hot path): its
+    ranges and points equal theirs exactly, at the window edges and across the wire range."""
+    from services.sensing.observers import NO_ECHO_MM, obstacle_points, sonar_range_m
+
+    cfg = SensingConfig()
+    lo, hi = cfg.min_range_m, cfg.max_range_m
+    edges = [0, 1, 49, 50, 51, 4998, 4999, 5000, 5001, 0xFFFE, NO_ECHO_MM]
+    readings = edges + list(range(0, 6000, 37))
+    est = StateEstimator(cfg)
+    for i in range(0, len(readings), 6):
+        mm = (readings[i : i + 6] + [NO_ECHO_MM] * 6)[:6]
+        s = est.update(frame(1000 + i, sonar=mm))
+        want = [sonar_range_m(m, lo, hi) for m in mm]
+        assert s.ranges_m == want
+        assert s.obstacles_body_m == obstacle_points(want, cfg.sonar_mount_m)
+
+
 def test_clock_unwraps_across_u32() -> None:
     est = StateEstimator()
     start = (1 << 32) - 50

@@ -267,10 +267,10 @@ class Mission:
                     # too close to turn: back off first (hysteresis escape_clear_m), but
                     # only while the way behind reads at least escape_back_m
                     lim = self._back_m + (self._clear_m if self._backing else 0.0)
-                    behind = self._range(ranges, "B" if nominal == "F" else "F")
-                    self._backing = s < lim and behind >= self._back_m
+                    back = "B" if nominal == "F" else "F"  # the task and sonar behind
+                    self._backing = s < lim and self._range(ranges, back) >= self._back_m
                     if self._backing:
-                        return ("B" if nominal == "F" else "F"), reason
+                        return back, reason
                 return self._side, reason
             self._backing = False
         if self._vertical_on and nominal not in _WAY_VERTICAL:
