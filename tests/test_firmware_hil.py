@@ -5,7 +5,8 @@ boot; sonar, IMU, pressure and encoder values injected at the pins arrive in SEN
 MOTORS frame sets the PWM and direction pins (round trip measured); host silence stops
 the motors within 500 ms and raises the STATUS flag; fresh MOTORS recover; corrupted
 frames are counted and never acted on; an absent IMU raises its flag without stalling the
-loop. Real-time mode for every timing check. Every harness started is killed at the end.
+loop; a hung firmware is reset by the AVR's hardware watchdog. Real-time mode for every
+timing check. Every harness started is killed at the end.
 
 Skip rule: without avr-gcc / libsimavr a non-root run skips loudly; as root they must be
 installed (scripts/setup.sh), so their absence fails.
@@ -303,6 +304,55 @@ def test_host_silence_stops_motors_and_recovers(rig: tuple[FirmwareInTheLoop, Li
     assert isinstance(st, proto.Status) and not st.flags & proto.StatusFlag.WATCHDOG_TRIPPED
     time.sleep(0.02)
     assert hil.motors() == (60, 70, -80)
+
+
+MCUSR_WDRF = 8
+"""MCUSR bit 3: the last reset was the watchdog's (also HELLO's reset cause 8)."""
+
+
+def test_hung_firmware_is_reset_by_the_hardware_watchdog(
+    rig: tuple[FirmwareInTheLoop, Link],
+) -> None:
+    """The AVR's own watchdog (500 ms) resets a firmware stuck in a loop: the host keeps
+    sending heartbeats, so only the hardware watchdog can stop the motors. After the reset
+    the motors are zero, HELLO and STATUS report the watchdog, and the firmware obeys
+    MOTORS again."""
+    hil, link = rig
+    link.motors((100, -50, 30))
+    link.collect(0.2, keepalive=True)
+    assert hil.motors() == (100, -50, 30)
+    assert hil.resets() == []
+    t_wall = time.monotonic()
+    t_hang_us, pc = hil.hang()
+    # hung: no SENSORS after what was already on the wire (a frame takes ~5 ms), the
+    # heartbeats go unanswered, and the PWM timers keep the motors running
+    frames = link.collect(0.3, keepalive=True)
+    late = [t - t_wall for t, f in frames if isinstance(f, proto.Sensors) and t - t_wall > 0.05]
+    assert late == [], f"SENSORS kept coming {late} s after the hang"
+    assert hil.motors() == (100, -50, 30)
+    _, hello = link.wait_for(lambda f: isinstance(f, proto.Hello), 1.5, keepalive=True)
+    assert isinstance(hello, proto.Hello) and hello.reset_cause == MCUSR_WDRF
+    resets = hil.resets()
+    assert len(resets) == 1 and resets[0][0] & MCUSR_WDRF, resets
+    hung_s = (resets[0][1] - t_hang_us) / 1e6
+    _, words, t_zero_us = hil.motors_changed()
+    assert words == (0, 0, 0)
+    stopped_s = (t_zero_us - t_hang_us) / 1e6
+    print(
+        f"\nhang at pc 0x{pc:04x}: watchdog reset after {hung_s * 1e3:.0f} ms, motors zero "
+        f"after {stopped_s * 1e3:.0f} ms of simulated time (WDTO_500MS)"
+    )
+    assert 0.45 <= hung_s <= 0.6
+    assert hung_s <= stopped_s <= hung_s + 0.01
+    _, st = link.wait_for(is_status, 1.0, keepalive=True)
+    assert isinstance(st, proto.Status)
+    assert st.reset_cause == MCUSR_WDRF and st.flags & proto.StatusFlag.WATCHDOG_RESET
+    # the rebooted firmware runs normally: sensors flow and MOTORS apply again
+    link.wait_for(lambda f: isinstance(f, proto.Sensors), 1.0, keepalive=True)
+    link.motors((40, 0, -40))
+    link.collect(0.2, keepalive=True)
+    assert hil.motors() == (40, 0, -40)
+    assert len(hil.resets()) == 1
 
 
 def corrupt_one_bit(frame: proto.Frame, bit: int) -> bytes:

@@ -16,9 +16,14 @@
  *   enc R1 R2 R3             encoder pulse rates, pulses/s (|R| is used: single-channel
  *                            encoders, the firmware takes the sign from the DIR pin)
  *   time                     -> "time <sim_us> <wall_us>"
+ *   hang                     fault injection: the instruction at the AVR's program counter
+ *                            becomes a jump to itself (rjmp .-2) until the next reset, as
+ *                            a stuck loop in the firmware would; -> "hang <T_US> <pc>"
  *   quit
  * stdout, on every change of a motor output (polled every 1000 cycles = 62.5 us):
  *   pwm D1 DIR1 D2 DIR2 D3 DIR3 T_US    (duty 0..255, dir 1 = negative, simulated time)
+ * and on every reset of the AVR after the first (the watchdog's, for one):
+ *   reset MCUSR T_US                    (MCUSR as the reset left it: bit 3 WDRF = watchdog)
  *
  * Single-threaded: one loop runs the core in 1 ms slices and services the pty and stdin
  * between slices.
@@ -273,6 +278,57 @@ static uint64_t wall_us(void)
     return (uint64_t)ts.tv_sec * 1000000u + (uint64_t)ts.tv_nsec / 1000u;
 }
 
+/* ---- resets and the "hang" fault ------------------------------------------------------ */
+static int hang_active;
+static avr_flashaddr_t hang_pc;
+static uint8_t hang_saved[2];
+static int started; /* set once the run loop starts: resets before it are not reported */
+
+/* MCUSR one cycle after a reset: every module's reset has run by then (the watchdog's sets
+ * WDRF), and the firmware has not yet reached its .init3 code, which clears MCUSR. */
+static avr_cycle_count_t reset_report_cb(avr_t *a, avr_cycle_count_t when, void *param)
+{
+    (void)when;
+    (void)param;
+    printf("reset %u %llu\n", (unsigned)a->data[0x54],
+           (unsigned long long)(a->cycle / (FREQ / 1000000)));
+    fflush(stdout);
+    return 0;
+}
+
+/* An io module's reset, called by avr_reset() (which first cancels every cycle timer, so
+ * the PWM poll is registered again): undo a "hang" and report the reset. */
+static void harness_reset(avr_io_t *io)
+{
+    (void)io;
+    if (hang_active) {
+        avr->flash[hang_pc] = hang_saved[0];
+        avr->flash[hang_pc + 1] = hang_saved[1];
+        hang_active = 0;
+    }
+    if (started) {
+        avr_cycle_timer_register(avr, PWM_POLL_CYCLES, pwm_poll_cb, NULL);
+        avr_cycle_timer_register(avr, 1, reset_report_cb, NULL);
+    }
+}
+
+static avr_io_t harness_io = {.kind = "harness", .reset = harness_reset};
+
+static void hang(void)
+{
+    if (!hang_active) {
+        hang_pc = avr->pc;
+        hang_saved[0] = avr->flash[hang_pc];
+        hang_saved[1] = avr->flash[hang_pc + 1];
+        avr->flash[hang_pc] = 0xFF; /* rjmp .-2 = 0xCFFF, little-endian */
+        avr->flash[hang_pc + 1] = 0xCF;
+        hang_active = 1;
+    }
+    printf("hang %llu %u\n", (unsigned long long)(avr->cycle / (FREQ / 1000000)),
+           (unsigned)hang_pc);
+    fflush(stdout);
+}
+
 /* ---- commands ----------------------------------------------------------------------- */
 static char cmd_buf[4096];
 static size_t cmd_len;
@@ -318,6 +374,8 @@ static void command(char *line)
         printf("time %llu %llu %llu\n", (unsigned long long)(avr->cycle / (FREQ / 1000000)),
                (unsigned long long)(wall_us() - wall_start), (unsigned long long)run_steps);
         fflush(stdout);
+    } else if (strcmp(tok, "hang") == 0) {
+        hang();
     } else if (strcmp(tok, "quit") == 0) {
         exit(0);
     } else {
@@ -424,6 +482,7 @@ int main(int argc, char **argv)
     avr->vcc = avr->avcc = avr->aref = 5000;
     avr->log = 0;
     avr->sleep = no_sleep;
+    avr_register_io(avr, &harness_io);
     fflush(stdout);
     dup2(saved_stdout, 1);
     close(saved_stdout);
@@ -479,6 +538,7 @@ int main(int argc, char **argv)
     }
     pty_open = 1;
     avr_cycle_timer_register(avr, PWM_POLL_CYCLES, pwm_poll_cb, NULL);
+    started = 1;
 
     wall_start = wall_us();
     avr_cycle_count_t start_cycle = avr->cycle;

@@ -158,6 +158,8 @@ class FirmwareInTheLoop:
         self._pwm_cv = threading.Condition(self._lock)
         self._stdin_lock = threading.Lock()  # whole command lines from any thread
         self._clock_reply: list[tuple[int, int]] = []
+        self._hang_reply: list[tuple[int, int]] = []
+        self._resets: list[tuple[int, int]] = []
         self._port: str | None = None
 
     # -- lifecycle
@@ -337,19 +339,37 @@ class FirmwareInTheLoop:
                 self._pwm_cv.wait(left)
             return self._pwm
 
-    def clock(self, timeout_s: float = 2.0) -> tuple[int, int]:
-        """(simulated us, wall us) since the AVR started: their ratio is the real-time factor."""
+    def _ask(
+        self, command: str, replies: list[tuple[int, int]], timeout_s: float
+    ) -> tuple[int, int]:
+        """Send ``command`` and wait for the first reply the reader files in ``replies``."""
         with self._lock:
-            self._clock_reply.clear()
-        self._send("time")
+            replies.clear()
+        self._send(command)
         deadline = time.monotonic() + timeout_s
         with self._pwm_cv:
-            while not self._clock_reply:
+            while not replies:
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise HilError("harness did not answer 'time'")
+                    raise HilError(f"harness did not answer {command!r}")
                 self._pwm_cv.wait(left)
-            return self._clock_reply[0]
+            return replies[0]
+
+    def clock(self, timeout_s: float = 2.0) -> tuple[int, int]:
+        """(simulated us, wall us) since the AVR started: their ratio is the real-time factor."""
+        return self._ask("time", self._clock_reply, timeout_s)
+
+    def hang(self, timeout_s: float = 2.0) -> tuple[int, int]:
+        """Fault injection: make the firmware hang where it is now (the harness turns the
+        instruction at the program counter into a jump to itself until the next reset).
+        Returns (simulated us, program counter as a byte address) of the hang."""
+        return self._ask("hang", self._hang_reply, timeout_s)
+
+    def resets(self) -> list[tuple[int, int]]:
+        """Every reset of the AVR since it started, as (MCUSR, simulated us): MCUSR bit 3
+        (8) is the watchdog's."""
+        with self._lock:
+            return list(self._resets)
 
     def _read_loop(self) -> None:
         proc = self._proc
@@ -365,6 +385,14 @@ class FirmwareInTheLoop:
                     with contextlib.suppress(ValueError, IndexError):
                         words = line.split()
                         self._clock_reply.append((int(words[1]), int(words[2])))
+                elif line.startswith("hang "):
+                    with contextlib.suppress(ValueError, IndexError):
+                        words = line.split()
+                        self._hang_reply.append((int(words[1]), int(words[2])))
+                elif line.startswith("reset "):
+                    with contextlib.suppress(ValueError, IndexError):
+                        words = line.split()
+                        self._resets.append((int(words[1]), int(words[2])))
                 self._pwm_cv.notify_all()
 
     def _stderr_text(self) -> str:
