@@ -14,6 +14,7 @@ installed (scripts/setup.sh), so their absence fails.
 
 from __future__ import annotations
 
+import asyncio
 import itertools
 import math
 import os
@@ -28,6 +29,9 @@ import pytest
 import serial
 
 from services.bridge import protocol as proto
+from services.common.bus import Bus, BusConfig, Subscription
+from services.common.keys import Keys
+from services.common.messages import BridgeStatus
 from services.sim.hil import (
     NO_ECHO_MM,
     FirmwareInTheLoop,
@@ -39,6 +43,7 @@ from services.sim.hil import (
     sonar_to_mm,
     speed_to_pulse_rate,
 )
+from tests.conftest import Procs, bus_env
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 SIMAVR_LIB = [
@@ -353,6 +358,49 @@ def test_hung_firmware_is_reset_by_the_hardware_watchdog(
     link.collect(0.2, keepalive=True)
     assert hil.motors() == (40, 0, -40)
     assert len(hil.resets()) == 1
+
+
+def test_bridge_reports_the_watchdog_reset(procs: Procs, router: str) -> None:
+    """The bridge service (a real process on a real router) on the firmware's pty: a hang
+    is a reset the operator sees, in BridgeStatus and as a warning in the bridge's log."""
+    require_simulator()
+    robot = "wdtbridge"
+    keys = Keys(robot)
+    with FirmwareInTheLoop(HilSettings(realtime=True)) as hil:
+        port = hil.start()
+        env = {
+            **bus_env(router),
+            "AUV_CONFIG": "/dev/null",
+            "AUV_ROBOT__ID": robot,
+            "AUV_BRIDGE__PORT": port,
+        }
+        procs.python("bridge", "services.bridge", env=env)
+
+        async def until(
+            sub: Subscription[BridgeStatus], pred: Callable[[BridgeStatus], bool], s: float
+        ) -> BridgeStatus:
+            deadline = time.monotonic() + s
+            while True:
+                left = deadline - time.monotonic()
+                assert left > 0, f"no matching BridgeStatus within {s} s"
+                st = await asyncio.wait_for(sub.get(), left)
+                if pred(st):
+                    return st
+
+        async def main() -> None:
+            async with Bus(BusConfig(connect=[router], open_timeout_s=5), keys, "dashboard") as bus:
+                status = bus.subscribe(keys.bridge_status, BridgeStatus, maxsize=256)
+                st = await until(status, lambda s: s.connected and s.firmware != "", 20)
+                assert (st.fw_reset_cause, st.fw_watchdog_reset) == (1, False)  # power-on
+                hil.hang()
+                st = await until(status, lambda s: s.fw_watchdog_reset, 3)
+                assert st.fw_reset_cause == MCUSR_WDRF and st.connected
+                print(f"\nBridgeStatus after the hang: {st}")
+
+        asyncio.run(main())
+        assert [c for c, _ in hil.resets()] == [MCUSR_WDRF]
+    log = procs.log("bridge")
+    assert "device_reset_by_watchdog reset_cause=8" in log, log[-2000:]
 
 
 def corrupt_one_bit(frame: proto.Frame, bit: int) -> bytes:

@@ -76,7 +76,7 @@ function renderFrame(f) {
   const b = st.bridge;
   if (b) {
     const rows = ["connected", "port", "firmware", "frames_rx", "frames_tx", "bad_frames", "reconnects", "watchdog_tripped",
-      "fw_crc_errors", "fw_framing_errors", "fw_rx_overruns", "fw_loop_overruns"];
+      "fw_crc_errors", "fw_framing_errors", "fw_rx_overruns", "fw_loop_overruns", "fw_reset_cause", "fw_watchdog_reset"];
     $("bridge").innerHTML = rows.map((k) => `<tr><td>${k.replace(/_/g, " ")}</td><td>${String(b[k])}</td></tr>`).join("");
   }
   const c = f.chain;

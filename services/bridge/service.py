@@ -20,7 +20,15 @@ import asyncio
 import logging
 import time
 
-from services.bridge.protocol import Heartbeat, Hello, Motors, ProtocolError, Sensors, Status
+from services.bridge.protocol import (
+    Heartbeat,
+    Hello,
+    Motors,
+    ProtocolError,
+    Sensors,
+    Status,
+    StatusFlag,
+)
 from services.bridge.transport import Link
 from services.common.bus import PIPELINE, TELEMETRY, Bus, Publisher, Subscription
 from services.common.messages import ActuationCommand, BridgeStatus, MotorsSent, SensorFrame
@@ -31,7 +39,9 @@ log = logging.getLogger(__name__)
 ACTUATION_STALE_S = 0.25
 """Actuation silent this long: the bridge sends neutral MOTORS (s)."""
 
-WATCHDOG_FLAG = 1 << 0
+WATCHDOG_FLAG = int(StatusFlag.WATCHDOG_TRIPPED)
+RESET_WATCHDOG = 8
+"""MCUSR's watchdog bit in a HELLO or STATUS reset cause (docs/protocol.md)."""
 
 
 def sensor_message(frame: Sensors, rx_ns: int) -> SensorFrame:
@@ -65,7 +75,8 @@ class Bridge:
         self.bad_commands = 0
 
     def status_message(self) -> BridgeStatus:
-        st, link = self.status, self.link
+        st, link, hello = self.status, self.link, self.hello
+        cause = st.reset_cause if st else hello.reset_cause if hello else 0
         return BridgeStatus(
             connected=link.connected,
             port=self.cfg.bridge.port,
@@ -83,6 +94,10 @@ class Bridge:
             fw_framing_errors=st.framing_errors if st else 0,
             fw_rx_overruns=st.rx_overruns if st else 0,
             fw_loop_overruns=st.loop_overruns if st else 0,
+            fw_reset_cause=cause,
+            fw_watchdog_reset=bool(
+                st.flags & StatusFlag.WATCHDOG_RESET if st else cause & RESET_WATCHDOG
+            ),
         )
 
     async def receive(self, sensors: Publisher, status: Publisher) -> None:
@@ -97,6 +112,12 @@ class Bridge:
                 status.put(self.status_message())
             elif isinstance(frame, Hello):
                 self.hello = frame
+                if frame.reset_cause & RESET_WATCHDOG:
+                    log.warning(
+                        "device_reset_by_watchdog reset_cause=%d: the firmware hung and the "
+                        "AVR's watchdog restarted it",
+                        frame.reset_cause,
+                    )
                 log.info(
                     "hello firmware=%s version=%d.%d.%d reset_cause=%d period_ms=%d",
                     frame.name,

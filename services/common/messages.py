@@ -186,6 +186,12 @@ class BridgeStatus(Message, kw_only=True):
     fw_framing_errors: int = 0
     fw_rx_overruns: int = 0
     fw_loop_overruns: int = 0
+    fw_reset_cause: int = 0
+    """MCUSR bits of the device's last reset, from HELLO and STATUS: 1 power-on, 2 external
+    (reset pin, e.g. the USB auto-reset), 4 brown-out, 8 watchdog; 0 = not heard yet."""
+    fw_watchdog_reset: bool = False
+    """The device's last reset was its hardware watchdog's: the firmware hung (STATUS flag
+    bit 4)."""
 
 
 class SimTruth(Message, kw_only=True):
