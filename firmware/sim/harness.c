@@ -64,6 +64,7 @@
 #define R_OCR0B 0x48
 #define R_TCCR1A 0x80
 #define R_OCR1AL 0x88
+#define R_MCUSR 0x54
 
 static avr_t *avr;
 static uint64_t run_steps; /* avr_run calls: instructions + sleep chunks */
@@ -290,14 +291,15 @@ static avr_cycle_count_t reset_report_cb(avr_t *a, avr_cycle_count_t when, void 
 {
     (void)when;
     (void)param;
-    printf("reset %u %llu\n", (unsigned)a->data[0x54],
+    printf("reset %u %llu\n", (unsigned)a->data[R_MCUSR],
            (unsigned long long)(a->cycle / (FREQ / 1000000)));
     fflush(stdout);
     return 0;
 }
 
-/* An io module's reset, called by avr_reset() (which first cancels every cycle timer, so
- * the PWM poll is registered again): undo a "hang" and report the reset. */
+/* An io module's reset, called by avr_reset() (which first cancels every cycle timer: the
+ * PWM poll is registered again, and an echo pulse whose fall was pending ends here): undo
+ * a "hang" and report the reset. */
 static void harness_reset(avr_io_t *io)
 {
     (void)io;
@@ -307,6 +309,7 @@ static void harness_reset(avr_io_t *io)
         hang_active = 0;
     }
     if (started) {
+        avr_raise_irq(echo_irq, 0);
         avr_cycle_timer_register(avr, PWM_POLL_CYCLES, pwm_poll_cb, NULL);
         avr_cycle_timer_register(avr, 1, reset_report_cb, NULL);
     }
