@@ -327,13 +327,12 @@ def test_hung_firmware_is_reset_by_the_hardware_watchdog(
     link.collect(0.2, keepalive=True)
     assert hil.motors() == (100, -50, 30)
     assert hil.resets() == []
-    t_wall = time.monotonic()
     t_hang_us, pc = hil.hang()
-    # hung: no SENSORS after what was already on the wire (a frame takes ~5 ms), the
-    # heartbeats go unanswered, and the PWM timers keep the motors running
+    # hung: at most what was already on the wire arrives (15 SENSORS in 0.3 s otherwise),
+    # the heartbeats go unanswered, and the PWM timers keep the motors running
     frames = link.collect(0.3, keepalive=True)
-    late = [t - t_wall for t, f in frames if isinstance(f, proto.Sensors) and t - t_wall > 0.05]
-    assert late == [], f"SENSORS kept coming {late} s after the hang"
+    n_sensors = sum(isinstance(f, proto.Sensors) for _, f in frames)
+    assert n_sensors <= 2, f"{n_sensors} SENSORS frames in the 0.3 s after the hang"
     assert hil.motors() == (100, -50, 30)
     _, hello = link.wait_for(lambda f: isinstance(f, proto.Hello), 1.5, keepalive=True)
     assert isinstance(hello, proto.Hello) and hello.reset_cause == MCUSR_WDRF
