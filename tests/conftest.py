@@ -15,14 +15,17 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Awaitable, Callable, Iterator, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
 from services.common.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
+
+M = TypeVar("M")
 
 
 def free_port() -> int:
@@ -49,6 +52,22 @@ async def wait_health(bus: Bus, names: set[str], within_s: float) -> None:
     while not names <= alive:
         assert time.monotonic() < deadline, f"not alive after {within_s} s: {names - alive}"
         await asyncio.sleep(0.05)
+
+
+async def until(
+    sub_get: Callable[[], Awaitable[M]],
+    pred: Callable[[M], bool],
+    within_s: float,
+    what: str = "condition not met",
+) -> M:
+    """The first message from ``sub_get`` that satisfies ``pred`` within ``within_s`` s."""
+    deadline = time.monotonic() + within_s
+    while True:
+        left = deadline - time.monotonic()
+        assert left > 0, f"{what} in {within_s} s"
+        msg = await asyncio.wait_for(sub_get(), left)
+        if pred(msg):
+            return msg
 
 
 def bus_env(endpoint: str) -> dict[str, str]:

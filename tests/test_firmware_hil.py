@@ -29,7 +29,7 @@ import pytest
 import serial
 
 from services.bridge import protocol as proto
-from services.common.bus import Bus, BusConfig, Subscription
+from services.common.bus import Bus, BusConfig
 from services.common.keys import Keys
 from services.common.messages import BridgeStatus
 from services.sim.hil import (
@@ -43,7 +43,7 @@ from services.sim.hil import (
     sonar_to_mm,
     speed_to_pulse_rate,
 )
-from tests.conftest import Procs, bus_env
+from tests.conftest import Procs, bus_env, until
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 SIMAVR_LIB = [
@@ -375,24 +375,14 @@ def test_bridge_reports_the_watchdog_reset(procs: Procs, router: str) -> None:
         }
         procs.python("bridge", "services.bridge", env=env)
 
-        async def until(
-            sub: Subscription[BridgeStatus], pred: Callable[[BridgeStatus], bool], s: float
-        ) -> BridgeStatus:
-            deadline = time.monotonic() + s
-            while True:
-                left = deadline - time.monotonic()
-                assert left > 0, f"no matching BridgeStatus within {s} s"
-                st = await asyncio.wait_for(sub.get(), left)
-                if pred(st):
-                    return st
-
         async def main() -> None:
             async with Bus(BusConfig(connect=[router], open_timeout_s=5), keys, "dashboard") as bus:
                 status = bus.subscribe(keys.bridge_status, BridgeStatus, maxsize=256)
-                st = await until(status, lambda s: s.connected and s.firmware != "", 20)
+                what = "no matching BridgeStatus"
+                st = await until(status.get, lambda s: s.connected and s.firmware != "", 20, what)
                 assert (st.fw_reset_cause, st.fw_watchdog_reset) == (1, False)  # power-on
                 hil.hang()
-                st = await until(status, lambda s: s.fw_watchdog_reset, 3)
+                st = await until(status.get, lambda s: s.fw_watchdog_reset, 3, what)
                 assert st.fw_reset_cause == MCUSR_WDRF and st.connected
                 print(f"\nBridgeStatus after the hang: {st}")
 

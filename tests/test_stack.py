@@ -14,10 +14,9 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
 
 import pytest
 
@@ -33,12 +32,11 @@ from services.common.messages import (
     SimTruth,
 )
 from services.sim.world import load_world
-from tests.conftest import ROOT, Procs, free_port, wait_health, wait_port
+from tests.conftest import ROOT, Procs, free_port, until, wait_health, wait_port
 
 pytestmark = pytest.mark.slow
 
 ROBOT = "stk"
-M = TypeVar("M")
 
 
 @dataclass
@@ -104,18 +102,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         procs.close()
 
 
-async def _until(
-    sub_get: Callable[[], Awaitable[M]], pred: Callable[[M], bool], within_s: float
-) -> M:
-    deadline = time.monotonic() + within_s
-    while True:
-        left = deadline - time.monotonic()
-        assert left > 0, "condition not met in time"
-        msg = await asyncio.wait_for(sub_get(), left)
-        if pred(msg):
-            return msg
-
-
 def test_avoids_the_wall_and_resumes_its_mission(stack: Stack) -> None:
     """The default world has a wall across the lane ahead of the start. Driving forward at
     it, the robot must turn away without touching anything, then take up its nominal task
@@ -173,7 +159,7 @@ def test_stack_comes_up_and_drives(stack: Stack) -> None:
             act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=256)
             truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=256)
             status = bus.subscribe(k.bridge_status, BridgeStatus, latest=True)
-            await _until(act.get, lambda m: m.source == "auto" and any(m.pwm), 20)
+            await until(act.get, lambda m: m.source == "auto" and any(m.pwm), 20)
             t0 = await truth.get()
             await asyncio.sleep(3.0)
             while (t := truth.poll()) is not None:
@@ -199,15 +185,15 @@ def test_planner_killed_gives_neutral_then_restarts(stack: Stack) -> None:
         async with stack.bus() as bus:
             k = stack.keys
             act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
-            await _until(act.get, lambda m: m.source == "auto", 10)
+            await until(act.get, lambda m: m.source == "auto", 10)
             killed = stack.kill("planner")
-            m = await _until(act.get, lambda m: m.source == "failsafe", 2)
+            m = await until(act.get, lambda m: m.source == "failsafe", 2)
             dt = time.monotonic() - killed
             print(f"planner kill -> neutral {dt * 1000:.0f} ms")
             assert m.pwm == [0, 0, 0] and "planner" in m.reason
             assert dt < 0.3, f"neutral {dt * 1000:.0f} ms after kill -9 of the planner"
             # The launcher restarts the planner and autonomy resumes.
-            await _until(act.get, lambda m: m.source == "auto", 15)
+            await until(act.get, lambda m: m.source == "auto", 15)
 
     asyncio.run(main())
 
@@ -218,16 +204,16 @@ def test_bridge_killed_device_watchdog_stops_motors(stack: Stack) -> None:
             k = stack.keys
             truth = bus.subscribe(k.sim_truth, SimTruth, maxsize=1024)
             act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
-            await _until(act.get, lambda m: m.source == "auto" and m.pwm[0] != 0, 15)
-            await _until(truth.get, lambda t: any(t.motors_rad_s) and not t.watchdog, 5)
+            await until(act.get, lambda m: m.source == "auto" and m.pwm[0] != 0, 15)
+            await until(truth.get, lambda t: any(t.motors_rad_s) and not t.watchdog, 5)
             killed = stack.kill("bridge")
-            t = await _until(truth.get, lambda t: t.watchdog, 2)
+            t = await until(truth.get, lambda t: t.watchdog, 2)
             dt = time.monotonic() - killed
             print(f"bridge kill -> device watchdog stop {dt * 1000:.0f} ms")
             assert t.motors_rad_s == [0.0, 0.0, 0.0]
             assert dt < 0.5, f"device stopped its motors {dt * 1000:.0f} ms after the bridge died"
             # The bridge comes back, the device resumes on fresh MOTORS frames.
-            await _until(truth.get, lambda t: not t.watchdog and any(t.motors_rad_s), 20)
+            await until(truth.get, lambda t: not t.watchdog and any(t.motors_rad_s), 20)
 
     asyncio.run(main())
 
@@ -241,10 +227,10 @@ def test_serial_link_lost_and_reopened(stack: Stack) -> None:
             k = stack.keys
             status = bus.subscribe(k.bridge_status, BridgeStatus, maxsize=256)
             sensors = bus.subscribe(k.sensors, SensorFrame, latest=True)
-            st0 = await _until(status.get, lambda s: s.connected, 15)
+            st0 = await until(status.get, lambda s: s.connected, 15)
             stack.kill("sim")
-            await _until(status.get, lambda s: not s.connected, 10)
-            st1 = await _until(status.get, lambda s: s.connected, 40)
+            await until(status.get, lambda s: not s.connected, 10)
+            st1 = await until(status.get, lambda s: s.connected, 40)
             assert st1.reconnects > st0.reconnects
             while sensors.poll() is not None:
                 pass
@@ -268,9 +254,9 @@ def test_estop_survives_an_actuation_restart(stack: Stack) -> None:
             k = stack.keys
             act = bus.subscribe(k.actuation_command, ActuationCommand, maxsize=1024)
             req = bus.publisher(k.estop_request, CONTROL)
-            await _until(act.get, lambda m: m.source == "auto", 15)
+            await until(act.get, lambda m: m.source == "auto", 15)
             req.put(EstopRequest(engage=True, reason="diver in the pool"))
-            await _until(act.get, lambda m: m.source == "estop", 2)
+            await until(act.get, lambda m: m.source == "estop", 2)
             await asyncio.sleep(0.3)  # the latch is on disk
             old = stack.children()["actuation"]
             stack.kill("actuation")
@@ -287,7 +273,7 @@ def test_estop_survives_an_actuation_restart(stack: Stack) -> None:
                 m = await asyncio.wait_for(act.get(), 2)
                 assert m.source == "estop" and m.pwm == [0, 0, 0], m
             req.put(EstopRequest(engage=False))
-            await _until(act.get, lambda m: m.source == "auto", 5)
+            await until(act.get, lambda m: m.source == "auto", 5)
 
     asyncio.run(main())
 

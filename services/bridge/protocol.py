@@ -28,7 +28,7 @@ import operator
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from enum import IntEnum
+from enum import IntEnum, IntFlag
 from typing import Any, ClassVar, Final
 
 from cobs import cobs
@@ -48,6 +48,7 @@ __all__ = [
     "Hello",
     "Motors",
     "ProtocolError",
+    "ResetCause",
     "Sensors",
     "Status",
     "StatusFlag",
@@ -94,6 +95,15 @@ class StatusFlag(IntEnum):
     RX_OVERRUN = 1 << 3
     WATCHDOG_RESET = 1 << 4
     SIMULATED = 1 << 5
+
+
+class ResetCause(IntFlag):
+    """Bits of the u8 reset cause carried by HELLO and STATUS (the AVR's MCUSR)."""
+
+    POWER_ON = 1 << 0
+    EXTERNAL = 1 << 1
+    BROWN_OUT = 1 << 2
+    WATCHDOG = 1 << 3
 
 
 class ProtocolError(ValueError):

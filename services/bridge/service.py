@@ -25,6 +25,7 @@ from services.bridge.protocol import (
     Hello,
     Motors,
     ProtocolError,
+    ResetCause,
     Sensors,
     Status,
     StatusFlag,
@@ -40,8 +41,6 @@ ACTUATION_STALE_S = 0.25
 """Actuation silent this long: the bridge sends neutral MOTORS (s)."""
 
 WATCHDOG_FLAG = int(StatusFlag.WATCHDOG_TRIPPED)
-RESET_WATCHDOG = 8
-"""MCUSR's watchdog bit in a HELLO or STATUS reset cause (docs/protocol.md)."""
 
 
 def sensor_message(frame: Sensors, rx_ns: int) -> SensorFrame:
@@ -96,7 +95,7 @@ class Bridge:
             fw_loop_overruns=st.loop_overruns if st else 0,
             fw_reset_cause=cause,
             fw_watchdog_reset=bool(
-                st.flags & StatusFlag.WATCHDOG_RESET if st else cause & RESET_WATCHDOG
+                st.flags & StatusFlag.WATCHDOG_RESET if st else cause & ResetCause.WATCHDOG
             ),
         )
 
@@ -112,7 +111,7 @@ class Bridge:
                 status.put(self.status_message())
             elif isinstance(frame, Hello):
                 self.hello = frame
-                if frame.reset_cause & RESET_WATCHDOG:
+                if frame.reset_cause & ResetCause.WATCHDOG:
                     log.warning(
                         "device_reset_by_watchdog reset_cause=%d: the firmware hung and the "
                         "AVR's watchdog restarted it",

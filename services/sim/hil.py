@@ -375,24 +375,21 @@ class FirmwareInTheLoop:
         proc = self._proc
         if proc is None or proc.stdout is None:
             return
+        # the harness's other lines: "time SIM_US WALL_US ...", "hang SIM_US PC",
+        # "reset MCUSR SIM_US"; each fills its list with its first two numbers
+        replies = {"time": self._clock_reply, "hang": self._hang_reply, "reset": self._resets}
         for line in proc.stdout:
             parsed = parse_pwm_line(line)
             with self._pwm_cv:
                 if parsed is not None:
                     self._pwm, self._pwm_t_us = parsed
                     self._pwm_changes += 1
-                elif line.startswith("time "):
-                    with contextlib.suppress(ValueError, IndexError):
-                        words = line.split()
-                        self._clock_reply.append((int(words[1]), int(words[2])))
-                elif line.startswith("hang "):
-                    with contextlib.suppress(ValueError, IndexError):
-                        words = line.split()
-                        self._hang_reply.append((int(words[1]), int(words[2])))
-                elif line.startswith("reset "):
-                    with contextlib.suppress(ValueError, IndexError):
-                        words = line.split()
-                        self._resets.append((int(words[1]), int(words[2])))
+                else:
+                    words = line.split()
+                    into = replies.get(words[0]) if words else None
+                    if into is not None:
+                        with contextlib.suppress(ValueError, IndexError):
+                            into.append((int(words[1]), int(words[2])))
                 self._pwm_cv.notify_all()
 
     def _stderr_text(self) -> str:
